@@ -1,0 +1,1 @@
+"""Thin command line: each module turns arguments into one library call."""

@@ -1,0 +1,60 @@
+"""``fgslam`` entry point: sub-commands, logging, and the mapping of errors to one line and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from fgslam import __version__
+from fgslam.errors import FgslamError
+
+#: sub-command modules of :mod:`fgslam.cli`; each has ``add_parser(subparsers)`` and ``run(args) -> int``
+COMMANDS = ("simulate", "info", "validate", "detect", "run", "import_util")
+
+EXIT_USER_ERROR = 2
+log = logging.getLogger("fgslam")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fgslam",
+        description="Acoustic SLAM: map loudspeakers and track one microphone from chirp arrival times.",
+        epilog="Run 'fgslam COMMAND --help' for the options of a command. Units are SI (m, s, Hz) unless named.")
+    parser.add_argument("--version", action="version", version=f"fgslam {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"fgslam.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"fgslam.cli.{name}":
+                continue  # command not part of this build
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+class _ArgumentParserExit(Exception):
+    pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(message)s" if args.verbose == 0 else "%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except FgslamError as exc:
+        print(f"fgslam {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print(f"fgslam {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,27 @@
+"""``fgslam validate DATASET``: exit 0 when the dataset follows the format, else one line and exit 2."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from fgslam.tools.dataset import load_dataset
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("validate", help="check a dataset against the format (exit 0, or one-line error and exit 2)",
+                       description="Check every file of DATASET against the dataset format, version 1. "
+                                   "Exit 0 when valid; otherwise print one line naming the file, line or key "
+                                   "and what was expected, and exit 2.")
+    p.add_argument("dataset", metavar="DATASET", help="dataset folder (holding dataset.toml)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    ds = load_dataset(args.dataset)
+    if ds.audio is not None:
+        ds.audio.read(0, min(ds.audio.frames, 4096))  # decode a block: a corrupt stream fails here
+    log.info("%s: valid fgslam dataset (version 1, %dD, %d speakers)", args.dataset, ds.dimension, len(ds.speakers))
+    return 0

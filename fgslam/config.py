@@ -1,0 +1,117 @@
+"""Typed configuration: sections are dataclasses with defaults in code.
+
+A run's configuration is one TOML file of sections (``[frontend]``, ``[graph]``,
+``[pf]``, ...). :func:`load_sections` fills each section's dataclass from the
+file, refusing unknown keys and wrong types with a one-line
+:class:`~fgslam.errors.ConfigError`; :func:`sections_to_toml` writes the
+effective configuration beside a run's results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from fgslam.errors import ConfigError
+
+
+def section_from_dict(cls: type, doc: dict, where: str) -> Any:
+    """Build the dataclass ``cls`` from ``doc``; ``where`` names the section in errors."""
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{where}: expected a table, got {doc!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for key, value in doc.items():
+        if key not in fields:
+            raise ConfigError(f"{where}: unknown key '{key}', expected one of {', '.join(fields)}")
+        values[key] = _coerce(value, hints[key], f"{where}.{key}")
+    try:
+        obj = cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    return obj
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin is typing.Literal:
+        if value not in typing.get_args(hint):
+            raise ConfigError(f"{where} = {value!r}, expected one of "
+                              + ", ".join(repr(a) for a in typing.get_args(hint)))
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1:
+            return _coerce(value, args[0], where)
+    if origin in (tuple, list):
+        if not isinstance(value, list):
+            raise ConfigError(f"{where} = {value!r}, expected an array")
+        inner = typing.get_args(hint)[0] if typing.get_args(hint) else Any
+        items = [_coerce(v, inner, where) for v in value]
+        return tuple(items) if origin is tuple else items
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} = {value!r}, expected a number")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} = {value!r}, expected an integer")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} = {value!r}, expected true or false")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} = {value!r}, expected text")
+        return value
+    return value
+
+
+def read_toml(path: str | Path) -> dict:
+    """Read a TOML file, mapping every failure to a one-line :class:`ConfigError`."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: not found, expected a TOML configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read ({exc})") from None
+
+
+def load_sections(doc: dict, sections: dict[str, type], where: str) -> dict[str, Any]:
+    """Fill every section dataclass from the TOML document ``doc`` (defaults where absent)."""
+    unknown = [k for k in doc if k not in sections]
+    if unknown:
+        raise ConfigError(f"{where}: unknown section [{unknown[0]}], expected one of "
+                          + ", ".join(f"[{s}]" for s in sections))
+    return {name: section_from_dict(cls, doc.get(name, {}), f"{where}: [{name}]")
+            for name, cls in sections.items()}
+
+
+def to_plain(obj: Any) -> Any:
+    """A TOML-ready structure from (nested) dataclasses, dropping None values."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if getattr(obj, f.name) is not None}
+    if isinstance(obj, dict):
+        return {k: to_plain(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if hasattr(obj, "item"):
+        return obj.item()
+    return obj
+
+
+def sections_to_toml(sections: dict[str, Any]) -> str:
+    """TOML text of the effective configuration."""
+    return tomli_w.dumps(to_plain(sections))

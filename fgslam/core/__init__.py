@@ -1,0 +1,1 @@
+"""Pure maths: geometry, alignment, metrics. No file I/O."""

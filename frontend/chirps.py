@@ -1,0 +1,66 @@
+"""Chirp bank: waveforms from the dataset's chirp specs, and a low-cross-talk designer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import scipy.signal
+import soundfile as sf
+
+from fgslam.errors import AudioError
+from fgslam.tools.dataset import Chirp
+
+#: default band of the chirp bank: near-inaudible for most adults, below 24 kHz Nyquist at 48 kHz
+DEFAULT_BAND_HZ = (16500.0, 23500.0)
+
+
+def waveform(chirp: Chirp, fs_hz: float, root: Path | None = None) -> np.ndarray:
+    """Samples of ``chirp`` at ``fs_hz``, starting at t = 0 (the chirp's start).
+
+    Parameters
+    ----------
+    chirp : Chirp
+        ``lfm``: linear sweep f0 -> f1 over duration_s, Tukey window ``taper``.
+        ``file``: mono waveform at ``fs_hz``, read relative to ``root``.
+    fs_hz : float
+        Sample rate, Hz.
+
+    Returns
+    -------
+    ndarray, (round(duration_s * fs_hz),) float64, scaled by ``amplitude``.
+    """
+    if chirp.kind == "file":
+        path = (root or Path(".")) / str(chirp.file)
+        try:
+            data, rate = sf.read(str(path), dtype="float64", always_2d=True)
+        except (sf.LibsndfileError, RuntimeError, OSError) as exc:
+            raise AudioError(f"{chirp.file}: unreadable chirp file ({' '.join(str(exc).split())})") from None
+        if rate != int(round(fs_hz)):
+            raise AudioError(f"{chirp.file}: sample rate {rate} Hz, expected the recording's {fs_hz:g} Hz")
+        return chirp.amplitude * data[:, 0]
+    n = int(round(chirp.duration_s * fs_hz))
+    t = np.arange(n) / fs_hz
+    sweep = scipy.signal.chirp(t, f0=chirp.f0_hz, t1=chirp.duration_s, f1=chirp.f1_hz, method="linear", phi=-90)
+    return chirp.amplitude * sweep * scipy.signal.windows.tukey(n, chirp.taper)
+
+
+def design_bank(n_speakers: int, band_hz: tuple[float, float] = DEFAULT_BAND_HZ, duration_s: float = 0.010,
+                taper: float = 0.2, guard_hz: float = 200.0) -> list[Chirp]:
+    """Linear sweeps in disjoint sub-bands of ``band_hz``, alternating up and down.
+
+    Disjoint bands keep the cross-correlation between speakers near the level
+    of the window's spectral leakage; alternating directions lowers it further
+    where neighbouring bands overlap through the taper. ``guard_hz`` is left
+    free between neighbouring sub-bands.
+    """
+    if n_speakers < 1:
+        raise ValueError("n_speakers must be >= 1")
+    lo, hi = band_hz
+    width = (hi - lo) / n_speakers
+    bank = []
+    for j in range(n_speakers):
+        f_lo, f_hi = lo + j * width + guard_hz / 2, lo + (j + 1) * width - guard_hz / 2
+        f0, f1 = (f_lo, f_hi) if j % 2 == 0 else (f_hi, f_lo)
+        bank.append(Chirp(kind="lfm", f0_hz=round(f0, 3), f1_hz=round(f1, 3), duration_s=duration_s, taper=taper))
+    return bank
