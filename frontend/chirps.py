@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import scipy.signal
 import soundfile as sf
 
 from fgslam.errors import AudioError
@@ -40,9 +39,31 @@ def waveform(chirp: Chirp, fs_hz: float, root: Path | None = None) -> np.ndarray
             raise AudioError(f"{chirp.file}: sample rate {rate} Hz, expected the recording's {fs_hz:g} Hz")
         return chirp.amplitude * data[:, 0]
     n = int(round(chirp.duration_s * fs_hz))
-    t = np.arange(n) / fs_hz
-    sweep = scipy.signal.chirp(t, f0=chirp.f0_hz, t1=chirp.duration_s, f1=chirp.f1_hz, method="linear", phi=-90)
-    return chirp.amplitude * sweep * scipy.signal.windows.tukey(n, chirp.taper)
+    return lfm_at(chirp, np.arange(n) / fs_hz)
+
+
+def lfm_at(chirp: Chirp, t_s: np.ndarray) -> np.ndarray:
+    """An ``lfm`` chirp evaluated at arbitrary times ``t_s`` (any shape) since its start; 0 outside.
+
+    The analytic form (sweep times a continuous Tukey window) lets the simulator
+    place a chirp at an exact fractional delay with no interpolation error, and
+    keeps the simulator and the matched filter on one waveform definition.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    dur = chirp.duration_s
+    u = t / dur
+    rate_hz_per_s = (chirp.f1_hz - chirp.f0_hz) / dur
+    phase = 2 * np.pi * (chirp.f0_hz * t + 0.5 * rate_hz_per_s * t * t)
+    alpha = chirp.taper
+    win = np.ones_like(u)
+    if alpha > 0:
+        edge = alpha / 2
+        rise = u < edge
+        fall = u > 1 - edge
+        win[rise] = 0.5 * (1 - np.cos(np.pi * u[rise] / edge))
+        win[fall] = 0.5 * (1 - np.cos(np.pi * (1 - u[fall]) / edge))
+    win[(u < 0) | (u >= 1)] = 0.0
+    return chirp.amplitude * win * np.sin(phase)
 
 
 def design_bank(n_speakers: int, band_hz: tuple[float, float] = DEFAULT_BAND_HZ, duration_s: float = 0.010,

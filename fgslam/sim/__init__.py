@@ -1,0 +1,6 @@
+"""Room simulator: pyroomacoustics image-source rooms, moving microphone, drifting odometry."""
+
+from fgslam.sim.scenario import Scenario
+from fgslam.sim.simulate import simulate
+
+__all__ = ["Scenario", "simulate"]

@@ -1,0 +1,106 @@
+"""A simulation scenario: every option of ``fgslam simulate``, typed, with defaults and units.
+
+The same dataclass fills the command-line options (one flag per field, its help
+from the field's metadata) and reads a scenario TOML file, so a scenario can be
+kept and re-run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+from fgslam.errors import ConfigError
+
+
+def _opt(default, help: str, **kw):
+    return field(default=default, metadata={"help": help, **kw})
+
+
+def _list_opt(default: list, help: str):
+    return field(default_factory=lambda: list(default), metadata={"help": help})
+
+
+@dataclass
+class Scenario:
+    """Room, emitters, path, odometry and noise of one simulated recording."""
+
+    seed: int = _opt(0, "random seed; the same seed gives the same dataset")
+    name: str = _opt("", "dataset name (default: the output folder's name)")
+    dimension: Literal[2, 3] = _opt(2, "2: speakers and microphone at one height, (x, y) positions; 3: (x, y, z)")
+    room_m: list[float] = _list_opt([6.0, 4.5, 3.0], "room size x, y, z in m (shoebox)")
+    rt60_s: float = _opt(0.3, "reverberation time RT60 in s (wall absorption from inverse Sabine); 0 = anechoic")
+    max_image_order: int = _opt(40, "cap on the image-source order (the tail beyond it is dropped)")
+    snr_db: float = _opt(20.0, "in-band SNR in dB: direct-path chirp power at the microphone over "
+                               "noise power in the chirp band")
+    oob_noise_db: float = _opt(20.0, "out-of-band room noise (below 8 kHz) level in dB relative to the "
+                                     "direct-path chirp power; loud but outside the chirp band")
+    fs_hz: int = _opt(48000, "sample rate of the recording in Hz")
+    speakers: int = _opt(4, "number of speakers")
+    speaker_positions: list[list[float]] = _list_opt([], "explicit speaker positions in m (one [x, y, z] per "
+                                                          "speaker; overrides automatic placement)")
+    known_speakers: int = _opt(1, "how many speakers' positions are written to dataset.toml as known "
+                                  "(the first ones); they fix the map frame")
+    start_prior_sigma_m: float = _opt(0.05, "sigma in m of the [start] prior written from the true start; "
+                                            "0 = write no start prior")
+    speaker_margin_m: float = _opt(0.3, "distance of automatically placed speakers from the walls in m")
+    height_m: float = _opt(1.2, "height of speakers and microphone in 2D, m")
+    band_hz: list[float] = _list_opt([16500.0, 23500.0], "chirp band low, high in Hz (disjoint sub-bands, "
+                                                         "alternating up/down sweeps)")
+    chirp_s: float = _opt(0.010, "chirp duration in s")
+    taper: float = _opt(0.2, "Tukey window fraction of each chirp, 0..1")
+    period_s: float = _opt(0.1, "emission period in s (all speakers emit together)")
+    first_s: float = _opt(0.1, "nominal time of the first emission on the recording clock in s")
+    duration_s: float = _opt(30.0, "length of the recording in s")
+    speed_mps: float = _opt(0.5, "microphone speed along its path in m/s")
+    path_margin_m: float = _opt(0.8, "distance the microphone path keeps from the walls in m")
+    truth_rate_hz: float = _opt(100.0, "rate of the ground-truth trajectory in Hz")
+    odometry: bool = _opt(True, "write odometry.csv (dead reckoning with drift)")
+    odometry_rate_hz: float = _opt(50.0, "rate of odometry.csv in Hz")
+    odo_scale_error: float = _opt(0.02, "odometry distance scale error (fraction; 0.02 = 2 %% long)")
+    odo_heading_rw_rad_per_sqrt_m: float = _opt(0.01, "odometry heading random walk in rad per sqrt(m)")
+    odo_heading_bias_rad_per_m: float = _opt(0.005, "odometry heading drift in rad per m travelled")
+    clock_offset_s: float | None = _opt(None, "emitter clock offset in s from the nominal schedule "
+                                              "(default: random within +-period/4)")
+    clock_drift_ppm: float = _opt(20.0, "emitter clock drift against the recording clock in ppm")
+    latency_ms: float = _opt(0.0, "per-speaker unknown output latency: uniform in 0..latency_ms ms")
+    drop_rate: float = _opt(0.0, "probability that a speaker's chirp is missing in a round (0..1)")
+    speed_of_sound_mps: float = _opt(343.0, "speed of sound in m/s")
+    subtype: str = _opt("PCM_16", "FLAC sample format (PCM_16 or PCM_24)")
+
+    def __post_init__(self) -> None:
+        check = [
+            (self.dimension in (2, 3), "dimension", "2 or 3"),
+            (len(self.room_m) == 3 and min(self.room_m) > 0, "room_m", "three positive sizes in m"),
+            (self.rt60_s >= 0, "rt60_s", "a number >= 0"),
+            (self.fs_hz >= 8000, "fs_hz", "a sample rate >= 8000 Hz"),
+            (self.speakers >= 1, "speakers", "at least 1"),
+            (0 <= self.known_speakers <= self.speakers, "known_speakers", f"0..{self.speakers}"),
+            (len(self.band_hz) == 2 and 0 < self.band_hz[0] < self.band_hz[1] < self.fs_hz / 2, "band_hz",
+             f"low < high below the Nyquist frequency {self.fs_hz / 2:g} Hz"),
+            (0 < self.chirp_s < self.period_s, "chirp_s", "a duration shorter than period_s"),
+            (0 <= self.taper <= 1, "taper", "a fraction in 0..1"),
+            (self.period_s > 0, "period_s", "a positive period in s"),
+            (self.duration_s > self.first_s + self.period_s, "duration_s", "longer than first_s + period_s"),
+            (self.speed_mps >= 0, "speed_mps", "a speed >= 0"),
+            (0 <= self.drop_rate < 1, "drop_rate", "a probability in 0..1"),
+            (self.latency_ms >= 0, "latency_ms", "a number >= 0"),
+            (self.subtype in ("PCM_16", "PCM_24"), "subtype", "PCM_16 or PCM_24"),
+            (all(min(self.room_m[:2]) > 2 * m for m in (self.path_margin_m, self.speaker_margin_m)),
+             "path_margin_m", "margins that leave room inside the room"),
+        ]
+        for ok, key, expected in check:
+            if not ok:
+                raise ConfigError(f"scenario: {key} = {getattr(self, key)!r}, expected {expected}")
+        for i, p in enumerate(self.speaker_positions):
+            if len(p) != 3 or not all(0 < x < r for x, r in zip(p, self.room_m)):
+                raise ConfigError(f"scenario: speaker_positions[{i}] = {p!r}, expected [x, y, z] inside the room")
+        if self.speaker_positions and len(self.speaker_positions) != self.speakers:
+            raise ConfigError(f"scenario: speaker_positions has {len(self.speaker_positions)} entries, "
+                              f"expected speakers = {self.speakers}")
+
+
+def scenario_fields() -> list[dataclasses.Field]:
+    """The scenario's fields, in declaration order (for building CLI options)."""
+    return list(dataclasses.fields(Scenario))
