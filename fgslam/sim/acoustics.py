@@ -22,6 +22,7 @@ import numpy as np
 import pyroomacoustics as pra
 import scipy.signal
 
+from fgslam.errors import ConfigError
 from fgslam.tools.dataset import Chirp
 from frontend.chirps import lfm_at, waveform
 
@@ -43,7 +44,11 @@ def image_sources(room_m: list[float], speakers_m: np.ndarray, rt60_s: float, fs
     """Image sources of every speaker in a shoebox room with reverberation time ``rt60_s``."""
     if rt60_s <= 0:
         return [ImageSources(s[None, :].copy(), np.ones(1), np.zeros(1, dtype=int)) for s in speakers_m]
-    e_absorption, order = pra.inverse_sabine(rt60_s, room_m)
+    try:
+        e_absorption, order = pra.inverse_sabine(rt60_s, room_m)
+    except ValueError:
+        raise ConfigError(f"scenario: rt60_s = {rt60_s!r} is too short for a {room_m} m room "
+                          "(inverse Sabine needs more than full absorption); use a longer RT60 or 0") from None
     room = pra.ShoeBox(room_m, fs=fs_hz, materials=pra.Material(e_absorption),
                        max_order=min(order, max_order), air_absorption=False)
     for s in speakers_m:

@@ -468,7 +468,7 @@ def _check_time(t: Table, strict: bool) -> None:
     if len(bad):
         r = bad[0] + 1
         word = "increasing" if strict else "non-decreasing"
-        raise t.fail(r, f"t_s = {ts[r]!r} after {ts[r - 1]!r}, expected {word} time")
+        raise t.fail(r, f"t_s = {float(ts[r])!r} after {float(ts[r - 1])!r}, expected {word} time")
 
 
 def _load_tdoa(path: Path, ids: list[str]) -> Tdoa:

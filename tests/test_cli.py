@@ -1,0 +1,74 @@
+"""Command line: help for every command, exit codes, one-line errors without tracebacks."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fgslam.cli.main import build_parser, main
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fgslam.cli.main", *args], capture_output=True, text=True)
+
+
+def test_every_command_has_help(capsys):
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    assert {"simulate", "info", "validate"} <= set(sub.choices)
+    for name, p in sub.choices.items():
+        text = p.format_help()
+        assert p.description, name
+        for action in p._actions:
+            if action.option_strings and action.dest != "help":
+                assert action.help, f"{name} {action.option_strings} has no help"
+
+
+def test_simulate_then_validate_and_info(tmp_path, capsys):
+    out = tmp_path / "new"
+    assert main(["-q", "simulate", str(out), "--seed", "1", "--duration-s", "1.5", "--no-progress"]) == 0
+    assert main(["validate", str(out)]) == 0
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "speakers  4" in text and "groundtruth/arrivals.csv" in text
+
+
+def test_scenario_file_and_flags(tmp_path):
+    scen = tmp_path / "scenario.toml"
+    scen.write_text("speakers = 3\nduration_s = 1.2\nrt60_s = 0.2\n")
+    out = tmp_path / "s"
+    assert main(["-q", "simulate", str(out), "--scenario", str(scen), "--speakers", "5", "--no-progress"]) == 0
+    from fgslam.tools.dataset import load_dataset
+    assert len(load_dataset(out).speakers) == 5
+
+
+@pytest.mark.parametrize("args,expected", [
+    (["validate", "/nonexistent/folder"], "not a folder"),
+    (["info", "/nonexistent/folder"], "not a folder"),
+    (["simulate", "/tmp/x", "--scenario", "/nonexistent.toml"], "not found"),
+])
+def test_bad_input_one_line_exit_2(args, expected):
+    res = run_cli(*args)
+    assert res.returncode == 2, res.stderr
+    assert expected in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_bad_scenario_value_exit_2(tmp_path):
+    scen = tmp_path / "bad.toml"
+    scen.write_text("rt60_s = 'long'\n")
+    res = run_cli("simulate", str(tmp_path / "o"), "--scenario", str(scen))
+    assert res.returncode == 2 and "rt60_s = 'long', expected a number" in res.stderr
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("name", ["room2d", "hall3d"])
+def test_bundled_datasets_validate(name):
+    if not (DATA / name).is_dir():
+        pytest.fail(f"bundled dataset data/{name} is missing")
+    assert main(["-q", "validate", str(DATA / name)]) == 0
