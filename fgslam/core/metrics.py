@@ -45,11 +45,13 @@ def interpolate_track(t_s: np.ndarray, track_t_s: np.ndarray, track_m: np.ndarra
 def trajectory_errors(t_s: np.ndarray, est_m: np.ndarray, truth_t_s: np.ndarray, truth_m: np.ndarray,
                       speakers_est: dict[str, np.ndarray] | None = None,
                       speakers_true: dict[str, np.ndarray] | None = None,
-                      mask: np.ndarray | None = None) -> dict:
+                      mask: np.ndarray | None = None, known: set[str] | frozenset = frozenset()) -> dict:
     """Trajectory and speaker errors, raw and after rigid alignment of the trajectory.
 
     Estimates outside the truth's time span are not scored. ``mask`` (N,) selects
-    the poses to score (e.g. flight part only).
+    the poses to score (e.g. flight part only). Speakers in ``known`` (given to
+    the solver) are listed but left out of the ``speaker_error`` summary, which
+    is over mapped speakers only.
     """
     inside = (t_s >= truth_t_s[0]) & (t_s <= truth_t_s[-1])
     if mask is not None:
@@ -66,7 +68,8 @@ def trajectory_errors(t_s: np.ndarray, est_m: np.ndarray, truth_t_s: np.ndarray,
         out["speakers"] = {s: float(np.linalg.norm(speakers_est[s] - speakers_true[s])) for s in common}
         out["speakers_aligned"] = {s: float(np.linalg.norm(speakers_est[s] @ rot.T + trans - speakers_true[s]))
                                    for s in common}
-        if common:
-            errs = np.array(list(out["speakers"].values()))
+        mapped = [s for s in common if s not in known]
+        if mapped:
+            errs = np.array([out["speakers"][s] for s in mapped])
             out["speaker_error"] = {"median_m": float(np.median(errs)), "max_m": float(np.max(errs))}
     return out

@@ -47,7 +47,8 @@ def compute_metrics(ds: Dataset, est: Estimate, mask: np.ndarray | None = None) 
         return {}
     truth = ds.truth.trajectory
     return trajectory_errors(est.t_s, est.position_m, truth.t_s, truth.position_m,
-                             est.speakers, ds.truth.speakers, mask=mask)
+                             est.speakers, ds.truth.speakers, mask=mask,
+                             known={s.id for s in ds.speakers if s.position is not None})
 
 
 def write_results(out: str | Path, ds: Dataset, est: Estimate, config_toml: str, runtime_s: dict[str, float],

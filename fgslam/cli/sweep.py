@@ -1,0 +1,44 @@
+"""``fgslam sweep SWEEP.toml``: a grid of simulations x backends x seeds on Dask distributed."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from fgslam.sweep import aggregate, load_sweep, run_sweep
+from fgslam.tools.layout import new_run_dir, point_latest
+from fgslam.tools.report import write_sweep
+
+log = logging.getLogger(__name__)
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("sweep", help="Monte-Carlo sweep of simulation parameters on a Dask cluster",
+                       description="Run the grid of simulation parameters x backends x seeds in SWEEP.toml on "
+                                   "Dask distributed (a local cluster on loopback by default), then write "
+                                   "sweep.csv, summary.md and one plot per parameter. Failed runs are listed, "
+                                   "not fatal. See fgslam.sweep for the file format.")
+    p.add_argument("sweep", metavar="SWEEP.toml", help="sweep description ([sweep], [base], [grid], [config])")
+    p.add_argument("--out", metavar="DIR", type=Path, default=None,
+                   help="output folder (default: results/sweep/<date_time>/, with a 'latest' link)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="address of an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: start a "
+                        "local cluster)")
+    p.add_argument("--workers", type=int, default=2, help="workers of the local cluster (default: 2)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = load_sweep(args.sweep)
+    rows = run_sweep(spec, scheduler=args.scheduler, n_workers=args.workers, progress=not args.no_progress)
+    out = args.out
+    if out is None:
+        out = new_run_dir("sweep")
+        point_latest(out)
+    written = write_sweep(rows, aggregate(rows, spec), spec.grid, spec.backends, out)
+    print(written[1].read_text())
+    failed = sum(1 for r in rows if r["error"])
+    print(f"{len(rows)} runs, {failed} failed; results in {out}")
+    return 0

@@ -1,0 +1,44 @@
+"""Compare backends across datasets: run each, then write one report."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from fgslam.errors import FgslamError
+from fgslam.runner import BACKENDS, load_run_config, run_dataset
+from fgslam.tools.dataset import load_dataset
+from fgslam.tools.layout import new_run_dir, point_latest
+from fgslam.tools.report import load_run, write_report
+
+log = logging.getLogger(__name__)
+
+
+def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path | None = None,
+            config: str | Path | None = None, progress: bool = True) -> tuple[Path, Path]:
+    """Run every backend on every dataset into ``out_dir/<dataset>/<backend>/`` and write the report.
+
+    A backend that fails on a dataset is shown as failed in the report, with its
+    one-line reason; the other runs go on. Returns the HTML and Markdown paths.
+    """
+    unknown = [b for b in backends if b not in BACKENDS]
+    if unknown or not backends:
+        raise FgslamError(f"--backends: '{','.join(unknown)}' unknown, expected some of {', '.join(BACKENDS)}")
+    load_run_config(config)  # refuse a bad configuration before any work
+    loaded = [load_dataset(d) for d in datasets]
+    if out_dir is None:
+        out_dir = new_run_dir("compare")
+        point_latest(out_dir)
+    out_dir = Path(out_dir)
+    records = []
+    for ds_dir, ds in zip(datasets, loaded):
+        for backend in backends:
+            run_dir = out_dir / ds.name / backend
+            log.info("%s: %s", ds.name, backend)
+            try:
+                run_dataset(load_dataset(ds_dir), backend, run_dir, config=config, progress=progress)
+                records.append(load_run(ds, backend, run_dir))
+            except FgslamError as exc:
+                log.warning("%s on %s failed: %s", backend, ds.name, exc)
+                records.append(load_run(ds, backend, run_dir, error=str(exc)))
+    return write_report(records, out_dir)

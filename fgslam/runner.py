@@ -1,0 +1,129 @@
+"""One run: a dataset and a backend in, the results folder of the spec out.
+
+This is what ``fgslam run`` calls, and what ``fgslam compare``, ``fgslam sweep``
+and the benchmarks call for each run:
+
+1. load and validate the dataset and the configuration;
+2. run the frontend when the dataset has audio but no ``arrivals.csv``;
+3. run the backend (round factor graph for arrivals, pairwise factors for ``tdoa.csv``);
+4. write ``trajectory.tum``, ``speakers.csv``, ``metrics.json`` and ``config.toml``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from fgslam.config import load_sections, read_toml, sections_to_toml
+from fgslam.errors import ConfigError, DatasetError
+from fgslam.estimate import Estimate
+from fgslam.tools.dataset import ARRIVALS, Dataset, load_dataset, save_arrivals
+from fgslam.tools.results import write_results
+
+log = logging.getLogger(__name__)
+
+
+def config_sections() -> dict[str, type]:
+    """Every section a run configuration may hold, with its dataclass (defaults in code)."""
+    from fgslam.backend.pairwise import PairwiseConfig
+    from fgslam.backend.solve import SECTIONS as GRAPH_SECTIONS
+    from fgslam.pf.slam import PfConfig
+    from frontend.config import FrontendConfig
+
+    return {"frontend": FrontendConfig, **GRAPH_SECTIONS, "pairwise": PairwiseConfig, "pf": PfConfig}
+
+
+def load_run_config(config: dict | str | Path | None, where: str = "config") -> dict[str, Any]:
+    """The typed sections of a run configuration: a TOML file, a parsed document, or None for defaults."""
+    if isinstance(config, (str, Path)):
+        where, config = str(config), read_toml(config)
+    return load_sections(config or {}, config_sections(), where)
+
+
+def _factor_graph(solver: str) -> Callable[[Dataset, dict, Path, bool], Estimate]:
+    def solve(ds: Dataset, sections: dict, out_dir: Path, progress: bool) -> Estimate:
+        if ds.arrivals is not None:
+            from fgslam.backend.solve import solve_batch, solve_isam2
+
+            return (solve_batch if solver == "batch" else solve_isam2)(ds, sections)
+        from fgslam.backend.pairwise import solve_pairwise
+
+        return solve_pairwise(ds, sections["pairwise"], solver=solver)
+    return solve
+
+
+def _particle_filter(ds: Dataset, sections: dict, out_dir: Path, progress: bool) -> Estimate:
+    from fgslam.pf.slam import run_pf
+
+    if ds.arrivals is None:
+        raise DatasetError(f"{ds.name}: the particle filter needs per-round arrivals (audio or {ARRIVALS}), "
+                           "this dataset has only tdoa.csv")
+    return run_pf(ds, sections["pf"], out_dir=out_dir)
+
+
+#: backend name -> solver(ds, sections, out_dir, progress) -> Estimate
+BACKENDS: dict[str, Callable[[Dataset, dict, Path, bool], Estimate]] = {
+    "batch": _factor_graph("batch"),
+    "isam2": _factor_graph("isam2"),
+    "pf": _particle_filter,
+}
+
+
+def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path,
+                config: dict | str | Path | None = None, progress: bool = True) -> dict:
+    """Run ``backend`` on ``dataset`` and write its results into ``out_dir``.
+
+    Returns
+    -------
+    dict
+        The metrics written to ``metrics.json`` (errors against truth where the
+        dataset has it, run times, the backend's info).
+    """
+    # 1. dataset and configuration
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend '{backend}' unknown, expected one of {', '.join(BACKENDS)}")
+    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    sections = load_run_config(config)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runtime: dict[str, float] = {}
+    t_start = time.perf_counter()
+
+    # 2. frontend, when only audio is there
+    if ds.arrivals is None and ds.audio is not None:
+        from frontend.pipeline import detect
+
+        t0 = time.perf_counter()
+        ds.arrivals = detect(ds, sections["frontend"], progress=progress)
+        runtime["frontend"] = time.perf_counter() - t0
+        save_arrivals(ds.arrivals, ds.speaker_ids, out_dir / ARRIVALS)
+        log.info("frontend: %d arrivals in %.2f s", len(ds.arrivals), runtime["frontend"])
+
+    # 3. backend
+    t0 = time.perf_counter()
+    est = BACKENDS[backend](ds, sections, out_dir, progress)
+    runtime["backend"] = time.perf_counter() - t0
+    runtime["total"] = time.perf_counter() - t_start
+
+    # 4. results
+    effective = {"run": {"backend": backend, "dataset": str(ds.root or ds.name)}, **sections}
+    return write_results(out_dir, ds, est, sections_to_toml(effective), runtime,
+                         metrics_mask=scoring_mask(ds, est))
+
+
+def scoring_mask(ds: Dataset, est: Estimate):
+    """Poses to score: all, unless the dataset asks to score only above a height (e.g. UTIL flights).
+
+    A dataset may carry ``[scoring] min_height_m`` in ``dataset.toml`` (an extra
+    table the format keeps); poses whose true height is below it are not scored.
+    """
+    min_z = (ds.extra.get("scoring") or {}).get("min_height_m")
+    if min_z is None or ds.dimension != 3 or ds.truth.trajectory is None:
+        return None
+    import numpy as np
+
+    z = np.interp(est.t_s, ds.truth.trajectory.t_s, ds.truth.trajectory.position_m[:, 2])
+    return z > float(min_z)
