@@ -21,7 +21,7 @@ from fgslam.config import load_sections, read_toml, sections_to_toml
 from fgslam.errors import ConfigError, DatasetError
 from fgslam.estimate import Estimate
 from fgslam.tools.dataset import ARRIVALS, Dataset, load_dataset, save_arrivals
-from fgslam.tools.results import write_results
+from fgslam.tools.results import scoring_mask, write_results
 
 log = logging.getLogger(__name__)
 
@@ -111,19 +111,4 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
     # 4. results
     effective = {"run": {"backend": backend, "dataset": str(ds.root or ds.name)}, **sections}
     return write_results(out_dir, ds, est, sections_to_toml(effective), runtime,
-                         metrics_mask=scoring_mask(ds, est))
-
-
-def scoring_mask(ds: Dataset, est: Estimate):
-    """Poses to score: all, unless the dataset asks to score only above a height (e.g. UTIL flights).
-
-    A dataset may carry ``[scoring] min_height_m`` in ``dataset.toml`` (an extra
-    table the format keeps); poses whose true height is below it are not scored.
-    """
-    min_z = (ds.extra.get("scoring") or {}).get("min_height_m")
-    if min_z is None or ds.dimension != 3 or ds.truth.trajectory is None:
-        return None
-    import numpy as np
-
-    z = np.interp(est.t_s, ds.truth.trajectory.t_s, ds.truth.trajectory.position_m[:, 2])
-    return z > float(min_z)
+                         metrics_mask=scoring_mask(ds, est.t_s))

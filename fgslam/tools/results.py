@@ -51,6 +51,21 @@ def compute_metrics(ds: Dataset, est: Estimate, mask: np.ndarray | None = None) 
                              known={s.id for s in ds.speakers if s.position is not None})
 
 
+def scoring_mask(ds: Dataset, t_s: np.ndarray) -> np.ndarray | None:
+    """Which times ``t_s`` (N,) to score, from the dataset's ``[scoring]`` table; None = all.
+
+    ``[scoring] min_height_m = 0.3`` in ``dataset.toml`` (an extra table, kept by
+    the format) scores only poses whose true height is above it, e.g. the flight
+    part of a UTIL flight. It reads the truth, so it is for scoring only.
+    """
+    min_z = (ds.extra.get("scoring") or {}).get("min_height_m")
+    truth = ds.truth.trajectory
+    if min_z is None or truth is None or truth.position_m.shape[1] < 3:
+        return None
+    z = np.interp(t_s, truth.t_s, truth.position_m[:, 2])
+    return (z > float(min_z)) & (t_s >= truth.t_s[0]) & (t_s <= truth.t_s[-1])
+
+
 def write_results(out: str | Path, ds: Dataset, est: Estimate, config_toml: str, runtime_s: dict[str, float],
                   metrics_mask: np.ndarray | None = None) -> dict:
     """Write trajectory.tum, speakers.csv, metrics.json (where truth exists) and config.toml into ``out``.

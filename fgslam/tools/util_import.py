@@ -32,6 +32,8 @@ log = logging.getLogger(__name__)
 
 #: UWB tag position in the vehicle body frame, m (UTIL README)
 TAG_LEVER_ARM_M = (-0.01245, 0.00127, 0.0908)
+#: the flight part is scored: true tag height above this, m (README of the UTIL data)
+FLIGHT_MIN_HEIGHT_M = 0.3
 #: extra file holding the IMU streams (not part of the dataset format; the loader ignores it)
 IMU_FILE = "imu.csv"
 GRAVITY_MPS2 = 9.80665
@@ -223,7 +225,8 @@ def util_dataset(flight_csv: str | Path, anchors_npz: str | Path, unknown_anchor
         truth=GroundTruth(trajectory=truth_track, speakers={anchor_id(i): anchors[i].copy()
                                                             for i in range(n_anchors)}),
         extra={"source": {"kind": "util-uwb-tdoa", "flight": fname, "tag_lever_arm_m": list(map(float, lever_arm_m)),
-                          "unknown_anchors": sorted(unknown), "imu_file": IMU_FILE}})
+                          "unknown_anchors": sorted(unknown), "imu_file": IMU_FILE},
+               "scoring": {"min_height_m": FLIGHT_MIN_HEIGHT_M}})
 
     imu = None
     if all(c in cols for c in ACC_COLS + GYRO_COLS):
@@ -274,3 +277,4 @@ def import_util(flight_csv: str | Path, anchors_npz: str | Path, out: str | Path
              len(ds.tdoa), len(ds.truth.trajectory), len(ds.speakers), len(set(unknown_anchors)), out)
     ds.root = out
     return ds
+

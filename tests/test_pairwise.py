@@ -1,0 +1,164 @@
+"""Pairwise range-difference (TDOA) solver on synthetic flights with known truth.
+
+Tolerances (physical units):
+- Hermite (WNOA) interpolation of a cubic: exact to 1e-9 m.
+- Stacked factor Jacobians against central differences: 1e-5 (relative to the entry scale).
+- 3D flight among 8 speakers, sigma 0.05 m, 5 % outliers up to +-3 m, no start prior:
+  track RMSE <= 0.08 m (batch and iSAM2).
+- Mapping with 4 of 8 speakers unknown: speaker error <= 0.15 m, track RMSE <= 0.10 m.
+- One pair with a +0.25 m bias, estimated with ``bias = "pair"``: within 0.06 m.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import B, L, V, X
+
+from fgslam.backend.pairwise import PairwiseConfig, solve_pairwise
+from fgslam.backend.tdoa_factor import IntervalMeasurements, hermite_coefficients, interval_factor
+from fgslam.core.metrics import interpolate_track
+from fgslam.errors import SolverError
+from fgslam.tools.dataset import Dataset, GroundTruth, Speaker, Tdoa, Track, replace
+
+SIGMA_M = 0.05
+RMSE_TOL_M = 0.08
+MAP_SPEAKER_TOL_M = 0.15
+MAP_RMSE_TOL_M = 0.10
+BIAS_TOL_M = 0.06
+
+ANCHORS_M = np.array([[-3.0, -4.0, 0.2], [-3.2, 3.8, 2.9], [3.7, 3.7, 0.2], [4.1, -4.3, 3.2],
+                      [-3.0, -4.4, 3.0], [3.9, -3.8, 0.2], [4.1, 3.9, 3.1], [-3.2, 3.3, 0.2]])
+
+
+def _truth(t_s: np.ndarray) -> np.ndarray:
+    """A figure-eight at 0.5-2 m height, ~1 m/s."""
+    return np.column_stack([2.0 * np.sin(0.5 * t_s), 1.5 * np.sin(1.0 * t_s), 1.2 + 0.6 * np.sin(0.3 * t_s)])
+
+
+def _flight(seed: int = 0, duration_s: float = 20.0, rate_hz: float = 200.0, outliers: float = 0.05,
+            pair_bias: dict | None = None, unknown: tuple[int, ...] = ()) -> Dataset:
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0, duration_s, int(duration_s * rate_hz)))
+    a = rng.integers(0, 8, len(t))
+    b = (a + rng.integers(1, 8, len(t))) % 8
+    p = _truth(t)
+    m = np.linalg.norm(p - ANCHORS_M[b], axis=1) - np.linalg.norm(p - ANCHORS_M[a], axis=1)
+    m += rng.normal(0, SIGMA_M, len(t))
+    bad = rng.random(len(t)) < outliers
+    m[bad] += rng.uniform(-3, 3, bad.sum())
+    for (pa, pb), bias in (pair_bias or {}).items():
+        m[(a == pa) & (b == pb)] += bias
+        m[(a == pb) & (b == pa)] -= bias
+    speakers = [Speaker(id=f"A{i}", position=None if i in unknown else ANCHORS_M[i].copy()) for i in range(8)]
+    tt = np.arange(0, duration_s, 0.01)
+    return Dataset(name="synthetic-flight", dimension=3, speakers=speakers,
+                   tdoa=Tdoa(t_s=t, speaker_a=a, speaker_b=b, range_diff_m=m),
+                   truth=GroundTruth(trajectory=Track(t_s=tt, position_m=_truth(tt)),
+                                     speakers={f"A{i}": ANCHORS_M[i] for i in range(8)}))
+
+
+def _rmse(ds: Dataset, est) -> float:
+    inner = (est.t_s > 0.5) & (est.t_s < est.t_s[-1] - 0.5)
+    truth = interpolate_track(est.t_s[inner], ds.truth.trajectory.t_s, ds.truth.trajectory.position_m)
+    return float(np.sqrt(np.mean(np.sum((est.position_m[inner] - truth) ** 2, axis=1))))
+
+
+def test_hermite_interpolates_a_cubic_exactly():
+    dt = 0.1
+    coef = np.array([0.3, -1.2, 0.7, 2.0])  # x(t) = c0 + c1 t + c2 t^2 + c3 t^3
+
+    def x(t):
+        return coef[0] + coef[1] * t + coef[2] * t ** 2 + coef[3] * t ** 3
+
+    def v(t):
+        return coef[1] + 2 * coef[2] * t + 3 * coef[3] * t ** 2
+
+    tau = np.linspace(0, dt, 7)
+    w = hermite_coefficients(tau, dt)
+    np.testing.assert_allclose(w @ np.array([x(0), v(0), x(dt), v(dt)]), x(tau), atol=1e-9)
+
+
+@pytest.mark.parametrize("loss", ["none", "huber", "cauchy"])
+def test_stacked_factor_jacobians_match_numerical(loss):
+    rng = np.random.default_rng(1)
+    n = 12
+    meas = IntervalMeasurements(
+        k=0, coef=hermite_coefficients(rng.uniform(0, 0.1, n), 0.1), a=rng.integers(0, 4, n),
+        b=rng.integers(4, 8, n), m=rng.normal(0, 2, n), inv_sigma=np.full(n, 1 / 0.1),
+        bias=np.column_stack([rng.integers(0, 3, n), np.full(n, -1)]),
+        bias_sign=np.column_stack([rng.choice([-1.0, 1.0], n), np.zeros(n)]))
+    unknown = np.zeros(8, bool)
+    unknown[[2, 5]] = True
+    factor = interval_factor(meas, ANCHORS_M, unknown, loss, 1.5,
+                             box=(np.full(3, -1.0), np.full(3, 1.2), 0.01))  # y of X(0) outside
+    values = gtsam.Values()
+    for key, val in [(X(0), [0.5, 1.4, 1.0]), (V(0), [0.3, -0.2, 0.1]), (X(1), [0.55, 1.35, 1.02]),
+                     (V(1), [0.2, -0.1, 0.2]), (L(2), ANCHORS_M[2] + 0.1), (L(5), ANCHORS_M[5] - 0.1)]:
+        values.insert(key, np.array(val, dtype=float))
+    for p in range(3):
+        values.insert(B(p), 0.05 * p)
+    lin = factor.linearize(values)
+    jac_analytic, _ = lin.jacobian()
+    eps = 1e-6
+    cols = []
+    for key in factor.keys():
+        dim = 1 if gtsam.Symbol(key).chr() == ord("b") else 3
+        for i in range(dim):
+            delta = gtsam.VectorValues()
+            for k2 in factor.keys():
+                d2 = 1 if gtsam.Symbol(k2).chr() == ord("b") else 3
+                vec = np.zeros(d2)
+                if k2 == key:
+                    vec[i] = eps
+                delta.insert(k2, vec)
+            plus = factor.whitenedError(values.retract(delta))
+            minus = factor.whitenedError(values.retract(delta.scale(-1.0)))
+            cols.append((plus - minus) / (2 * eps))
+    jac_numeric = np.column_stack(cols)
+    scale = max(1.0, np.abs(jac_numeric).max())
+    np.testing.assert_allclose(jac_analytic, jac_numeric, atol=1e-5 * scale)
+
+
+@pytest.mark.parametrize("solver", ["batch", "isam2"])
+def test_tracks_synthetic_flight_with_outliers_without_start(solver):
+    ds = _flight(seed=2)
+    est = solve_pairwise(ds, PairwiseConfig(sigma_m=SIGMA_M), solver=solver)
+    assert est.position_m.shape == (len(est.t_s), 3)
+    assert _rmse(ds, est) <= RMSE_TOL_M
+    assert est.info["solver"] == solver and est.info["solve_time_s"] > 0
+    assert set(est.speakers) == {f"A{i}" for i in range(8)}
+
+
+def test_maps_four_unknown_speakers():
+    unknown = (4, 5, 6, 7)
+    ds = _flight(seed=3, unknown=unknown)
+    est = solve_pairwise(ds, PairwiseConfig(sigma_m=SIGMA_M))
+    for i in unknown:
+        assert np.linalg.norm(est.speakers[f"A{i}"] - ANCHORS_M[i]) <= MAP_SPEAKER_TOL_M
+        assert est.speaker_sigma_m[f"A{i}"].shape == (3,)
+        assert np.all(est.speaker_sigma_m[f"A{i}"] < 0.1)
+    assert _rmse(ds, est) <= MAP_RMSE_TOL_M
+    # known speakers are returned as given
+    np.testing.assert_array_equal(est.speakers["A0"], ANCHORS_M[0])
+
+
+@pytest.mark.parametrize("solver", ["batch", "isam2"])
+def test_estimates_a_pair_bias(solver):
+    ds = _flight(seed=4, pair_bias={(1, 2): 0.25}, outliers=0.0)
+    est = solve_pairwise(ds, PairwiseConfig(sigma_m=SIGMA_M, bias="pair", bias_sigma_m=0.3), solver=solver)
+    assert abs(est.info["bias_m"]["A1-A2"] - 0.25) <= BIAS_TOL_M
+    assert abs(est.info["bias_m"]["A3-A4"]) <= BIAS_TOL_M
+
+
+def test_refuses_unsolvable_input():
+    ds = _flight(seed=5, duration_s=3.0)
+    with pytest.raises(SolverError, match="tdoa"):
+        solve_pairwise(replace(ds, tdoa=None))
+    few = replace(ds, speakers=[Speaker(id=s.id, position=s.position if i < 3 else None)
+                                for i, s in enumerate(ds.speakers)])
+    with pytest.raises(SolverError, match="known position"):
+        solve_pairwise(few)
+    with pytest.raises(SolverError, match="solver"):
+        solve_pairwise(ds, solver="ekf")
