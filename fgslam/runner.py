@@ -61,7 +61,7 @@ def _particle_filter(ds: Dataset, sections: dict, out_dir: Path, progress: bool)
     if ds.arrivals is None:
         raise DatasetError(f"{ds.name}: the particle filter needs per-round arrivals (audio or {ARRIVALS}), "
                            "this dataset has only tdoa.csv")
-    return run_pf(ds, sections["pf"], out_dir=out_dir)
+    return run_pf(ds, sections["pf"], out_dir=out_dir, progress=progress, graph_sections=sections)
 
 
 #: backend name -> solver(ds, sections, out_dir, progress) -> Estimate
