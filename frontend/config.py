@@ -1,0 +1,86 @@
+"""The ``[frontend]`` configuration section (defaults in code)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class FrontendConfig:
+    """Parameters of the audio frontend; times in s, levels in dB."""
+
+    #: overlap-save FFT length, samples (a fast length >= 2 chirp lengths); sets the streaming latency
+    nfft: int = 8192
+    #: decimated baseband rate over the widest chirp band
+    oversample: float = 4.0
+    #: matched filter weighted by (share of the bin's chirp power that is this speaker's) ** this; 0 = plain
+    crosstalk_weight: float = 1.0
+    #: refine the first path by a joint fit of it and its strongest later neighbours (reflections)
+    multipath_fit: bool = True
+    #: paths in that fit, the first path included
+    multipath_max_paths: int = 4
+    #: a later path (or a neighbour's cross-talk) whose side-lobe power at the first path is this far
+    #: below it is left out of the fit (cancellation), dB
+    negligible_db: float = -60.0
+    #: rounds of subtracting the neighbouring speakers' fitted paths from each filter output and fitting
+    #: again (0 = off)
+    crosstalk_iterations: int = 1
+    #: final first-path delay from a fit to the rising half of its main lobe (against unresolved echoes)
+    leading_edge: bool = False
+    #: resolve a reflection inside the first path's main lobe when two paths explain this much more
+    #: power than one, in units of the noise power (dB); None = off
+    split_gain_db: float | None = None
+    #: CFAR: a peak must exceed the noise-floor median by this much (matched-filter output power)
+    threshold_db: float = 13.0
+    #: the noise floor is the median envelope power over this span before a search window
+    floor_window_s: float = 0.020
+    #: CFAR bound near a tracked speaker's predicted arrival (track-before-detect)
+    track_threshold_db: float = 9.0
+    #: half width of that expected region
+    track_halfwidth_s: float = 0.0005
+    #: a pick later than the prediction by more than this (+ growth per missed round) is an echo: dropped
+    late_gate_s: float = 0.001
+    late_gate_growth_s: float = 0.0003
+    #: a pick earlier than the track by more than the late gate moves the track at once when this much
+    #: over the blind threshold, else only when confirmed by a consistent early pick within this many rounds
+    #: (0 = always at once: confirmation lost more echo-locked rounds than it saved false jumps, see
+    #: docs/frontend.md)
+    jump_extra_db: float = 0.0
+    jump_confirm_rounds: int = 4
+    #: the direct path is searched this long before the strongest peak of a window
+    first_path_window_s: float = 0.010
+    #: ... and may be this much weaker than the strongest peak
+    first_path_rel_db: float = 15.0
+    #: earlier peaks are looked for after removing this many strongest paths (CLEAN; 0 = off) ...
+    clean_paths: int = 3
+    #: ... and must then exceed the removed paths' raw side-lobe envelope by this much (negative)
+    clean_margin_db: float = -6.0
+    #: without CLEAN, an earlier peak must exceed a later, stronger peak's side lobe by this much
+    sidelobe_margin_db: float = 6.0
+    #: a peak must exceed the other speakers' measured cross-talk by this much
+    crosstalk_margin_db: float = 6.0
+    #: half width of a tracked speaker's search window
+    search_half_width_s: float = 0.008
+    #: window widening per missed round
+    search_growth_s: float = 0.002
+    #: all arrivals of one round lie within this span (room diagonal / c + latencies); capped at 0.45 period
+    max_spread_s: float = 0.060
+    #: periods folded to acquire the schedule
+    acquisition_periods: int = 4
+    #: the folded envelope's peak must exceed its median by this much
+    acquisition_threshold_db: float = 10.0
+    #: extra CFAR margin when (re)acquiring one speaker in a wide window
+    reacquire_extra_db: float = 3.0
+    #: a tracked speaker missed this many rounds in a row is searched widely again
+    lost_after_rounds: int = 8
+    #: alpha-beta tracker gains (arrival time, per-round rate)
+    alpha: float = 0.7
+    beta: float = 0.3
+    #: fastest receiver (or speaker) motion; bounds a track's change of arrival time per round
+    max_speed_mps: float = 2.0
+    #: samples at or above this magnitude (full scale 1) count as clipped
+    clip_level: float = 0.999
+    #: refuse recordings with more clipped samples than this fraction
+    max_clipped_fraction: float = 0.001
+    #: samples read per block in batch mode
+    block_size: int = 1 << 16

@@ -1,0 +1,161 @@
+"""First-path picking in one speaker's correlation envelope, against echoes, side lobes and cross-talk.
+
+Indoors the direct path is often weaker than a reflection, so the strongest
+peak is not the answer. In a search window the picker
+
+1. keeps the local maxima of the envelope power that clear three bounds:
+   the CFAR bound (``threshold_db`` over the noise floor, the median envelope
+   power of the preceding period -- chirps fill a small part of it, so the
+   median is the noise and reverberation level), and the cross-talk bound
+   (the other speakers' envelope near that lag times the measured cross-talk
+   of their chirp into this filter, plus ``crosstalk_margin_db``);
+2. takes the strongest of them inside the window;
+3. removes the strongest path and its strongest later neighbours (a joint
+   complex fit, CLEAN) and returns the earliest local maximum of the residual at
+   most ``first_path_window_s`` before it that clears the CFAR and cross-talk
+   bounds, is within ``first_path_rel_db`` of the strongest, and exceeds the
+   removed paths' raw side-lobe envelope plus ``clean_margin_db``; else the
+   strongest. A weaker but earlier direct path wins over a strong reflection, a
+   side lobe of that reflection does not. (Without CLEAN: the earliest kept
+   maximum above the side lobes of every later, stronger peak plus
+   ``sidelobe_margin_db``.)
+
+SNR is the picked peak's power over the noise floor (dB, after the matched
+filter).
+
+Track-before-detect: where a tracked speaker's direct path is expected
+(prediction +- ``track_halfwidth_s``) the CFAR bound is lowered to
+``track_threshold_db``, so a direct path too weak for the blind threshold is
+still found next to its stronger reflections.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Pick(NamedTuple):
+    """A picked first path: ``index`` into the envelope, ``snr_db``, and ``rel_db`` (first / strongest)."""
+
+    index: int
+    snr_db: float
+    rel_db: float
+    #: kept peaks after the first path within a chirp length, strongest first (for the multi-path fit)
+    later: list[int]
+    #: noise-floor power used
+    floor: float
+
+
+def local_maxima(env: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """Indices ``i`` in ``[max(lo, 1), min(hi, len - 1))`` with ``env[i-1] <= env[i] > env[i+1]``."""
+    lo, hi = max(lo, 1), min(hi, len(env) - 1)
+    if hi <= lo:
+        return np.zeros(0, dtype=np.int64)
+    mid = env[lo:hi]
+    is_max = (mid >= env[lo - 1:hi - 1]) & (mid > env[lo + 1:hi + 1])
+    return np.nonzero(is_max)[0] + lo
+
+
+def pick_first_path(env: np.ndarray, lo: int, hi: int, floor: float, bound: np.ndarray, sidelobe: np.ndarray,
+                    lookback: int, threshold_db: float, rel_db: float, sidelobe_margin_db: float,
+                    expect: tuple[int, int] | None = None, expect_threshold_db: float | None = None,
+                    max_later: int = 4, clean: Callable[[list[int]], np.ndarray] | None = None,
+                    clean_margin_db: float = -6.0, clean_paths: int = 3) -> Pick | None:
+    """Pick the first path of one arrival.
+
+    Parameters
+    ----------
+    env : ndarray, (L,)
+        Envelope power of this speaker's filter (decimated lags).
+    lo, hi : int
+        Search window for the strongest peak, indices into ``env``.
+    floor : float
+        Noise-floor power.
+    bound : ndarray, (L,)
+        Cross-talk power bound per lag (0 where none).
+    sidelobe : ndarray, (K,)
+        Side-lobe power envelope of this chirp relative to its peak, by |lag|.
+    lookback : int
+        How far before the strongest peak the first path is searched, samples.
+    threshold_db, rel_db, sidelobe_margin_db : float
+        See the module docstring.
+    expect : (int, int), optional
+        Index range where a tracked direct path is expected; there the CFAR
+        bound is ``expect_threshold_db`` instead (track-before-detect).
+    clean : callable, optional
+        ``clean(peaks) -> residual envelope power`` (like ``env``) with the paths
+        at ``peaks`` fitted and removed. When given, earlier peaks are looked for
+        in the residual of the strongest ``clean_paths`` paths (their side lobes
+        gone); the raw envelope there must still exceed the removed paths' side-lobe
+        envelope by ``clean_margin_db`` (paths merged in the strongest peak leave
+        side lobes the fit does not remove).
+
+    Returns
+    -------
+    Pick or None when no peak clears the bounds.
+    """
+    cand = local_maxima(env, lo - lookback, hi)
+    if not len(cand):
+        return None
+    power = env[cand]
+    cfar = np.full(len(cand), floor * 10 ** (threshold_db / 10))
+    if expect is not None:
+        cfar[(cand >= expect[0]) & (cand < expect[1])] = floor * 10 ** (expect_threshold_db / 10)
+    keep = (power >= cfar) & (power >= bound[cand])
+    cand, power = cand[keep], power[keep]
+    inside = (cand >= lo) & (cand < hi)
+    if not inside.any():
+        return None
+    s = int(np.argmax(np.where(inside, power, -np.inf)))
+    strongest = power[s]
+    sl_margin = 10 ** (sidelobe_margin_db / 10)
+    first = s
+    earlier = np.nonzero((cand >= cand[s] - lookback) & (cand < cand[s])
+                         & (power >= strongest * 10 ** (-rel_db / 10)))[0]
+    if len(earlier) and clean is not None:
+        # CLEAN: remove the strongest paths, then look for an earlier one in what is left
+        later = np.nonzero((cand > cand[s]) & (cand <= cand[s] + len(sidelobe)))[0]
+        later = later[np.argsort(-power[later])][:clean_paths - 1]
+        peaks = [int(cand[s])] + [int(cand[i]) for i in later]
+        res = clean(peaks)
+        rc = local_maxima(res, int(cand[s]) - lookback, int(cand[s]) - 1)
+        rp = res[rc]
+        dist = np.minimum(np.abs(rc[:, None] - np.array(peaks)[None, :]), len(sidelobe) - 1)
+        lobe_bound = (env[peaks][None, :] * sidelobe[dist]).max(axis=1) * 10 ** (clean_margin_db / 10)
+        rcfar = np.full(len(rc), floor * 10 ** (threshold_db / 10))
+        if expect is not None:
+            rcfar[(rc >= expect[0]) & (rc < expect[1])] = floor * 10 ** (expect_threshold_db / 10)
+        ok = (rp >= rcfar) & (rp >= bound[rc]) \
+            & (rp >= strongest * 10 ** (-rel_db / 10)) & (env[rc] >= lobe_bound)
+        for i in np.nonzero(ok)[0]:
+            # not a side lobe of a stronger peak left in the residual (e.g. the direct path itself)
+            stronger = np.nonzero((rc > rc[i]) & (rp > rp[i]))[0]
+            d = np.minimum(rc[stronger] - rc[i], len(sidelobe) - 1)
+            if len(stronger) and np.any(rp[i] <= rp[stronger] * sidelobe[d] * sl_margin):
+                ok[i] = False
+                continue
+            break
+        if ok.any():
+            c = int(rc[np.argmax(ok)])
+            later_all = np.nonzero((cand > c) & (cand <= c + len(sidelobe)))[0]
+            later_all = later_all[np.argsort(-power[later_all])][:max_later]
+            return Pick(index=c, snr_db=float(10 * np.log10(res[c] / floor)),
+                        rel_db=float(10 * np.log10(res[c] / strongest)),
+                        later=[int(cand[i]) for i in later_all], floor=floor)
+        earlier = earlier[:0]
+    for c in earlier:
+        later = np.arange(c + 1, len(cand))
+        later = later[power[later] > power[c]]
+        dist = np.minimum(cand[later] - cand[c], len(sidelobe) - 1)
+        if len(later) and np.any(power[c] <= power[later] * sidelobe[dist] * sl_margin):
+            continue  # a side lobe of a stronger, later peak
+        first = int(c)
+        break
+    after = np.nonzero((cand > cand[first]) & (cand <= cand[first] + len(sidelobe)))[0]
+    after = after[np.argsort(-power[after])][:max_later]
+    return Pick(index=int(cand[first]), snr_db=float(10 * np.log10(power[first] / floor)),
+                rel_db=float(10 * np.log10(power[first] / strongest)), later=[int(cand[i]) for i in after],
+                floor=floor)

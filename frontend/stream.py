@@ -1,0 +1,423 @@
+"""Streaming detector: audio blocks in, arrivals of completed rounds out.
+
+The batch path (:func:`frontend.pipeline.detect`) drives this same core over
+large blocks. The core cuts its input into fixed overlap-save segments that do
+not depend on how the caller blocks the audio, so streaming with 4096-sample
+blocks gives the batch arrivals bit for bit.
+
+A round is reported as soon as the envelope covers the last of its search
+windows plus one chirp length (the later paths of the multi-path fit): about
+one FFT hop (``nfft`` samples, 0.16 s at 8192 / 48 kHz) plus ~20 ms after the
+round's last chirp; the very first rounds wait for acquisition
+(``acquisition_periods`` periods).
+
+Per round: (1) first-path pick per speaker in its search window, gated
+against its track; (2) joint multi-path fit of each first path; (3) cross-talk
+cancellation between speakers and a second fit; (4) arrivals reported, tracks
+updated.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import NamedTuple
+
+import numpy as np
+import scipy.ndimage
+
+from fgslam.errors import AudioError
+from fgslam.tools.dataset import Dataset
+from frontend.chirps import waveform
+from frontend.config import FrontendConfig
+from frontend.matched import MatchedFilterBank
+from frontend.picking import pick_first_path
+from frontend.rounds import Track, fold_phases, round_start_phase
+
+log = logging.getLogger(__name__)
+
+#: arrivals more than this far below the loudest recent one are not believed (noise-free input), dB
+DYNAMIC_RANGE_DB = 80.0
+
+
+class Arrival(NamedTuple):
+    """One detected direct-path arrival. ``speaker`` indexes the chirp list / ``ds.speakers``."""
+
+    round: int
+    speaker: int
+    t_s: float
+    snr_db: float
+    quality: float
+    rel_db: float
+
+
+class StreamingDetector:
+    """Matched filter, first-path picking and round association over a stream of blocks.
+
+    Parameters
+    ----------
+    source : Dataset or list of ndarray
+        A dataset with audio, chirps and ``[emission]``; or the chirp waveforms
+        (each (M_j,), start at sample 0), then ``period_s`` (and ``first_s``) are required.
+    fs_hz : float
+        Sample rate of the stream, Hz.
+    cfg : FrontendConfig, optional
+    period_s, first_s : float, optional
+        Emission schedule, when ``source`` is a list of waveforms.
+    """
+
+    def __init__(self, source: Dataset | list[np.ndarray], fs_hz: float, cfg: FrontendConfig | None = None,
+                 period_s: float | None = None, first_s: float | None = None, speed_of_sound_mps: float = 343.0):
+        self.cfg = cfg = cfg or FrontendConfig()
+        if isinstance(source, Dataset):
+            if source.emission is None:
+                raise AudioError("dataset.toml: missing table [emission], required to detect arrivals")
+            chirps = [waveform(s.chirp, fs_hz, source.root) for s in source.speakers]
+            period_s, first_s = source.emission.period_s, source.emission.first_s
+            speed_of_sound_mps = source.speed_of_sound_mps
+        else:
+            chirps = [np.asarray(c, dtype=np.float64) for c in source]
+        if period_s is None:
+            raise ValueError("period_s is required with a list of chirp waveforms")
+        self.fs_hz, self.period_s, self.first_s = float(fs_hz), float(period_s), first_s
+        self.mf = MatchedFilterBank(chirps, fs_hz, cfg.nfft, cfg.oversample, cfg.crosstalk_weight)
+        self.n_speakers = len(chirps)
+        dt = self.mf.dt_s
+        self._dt = dt
+        self._lookback = int(round(cfg.first_path_window_s / dt))
+        self._track_hw = cfg.track_halfwidth_s / dt
+        self._n_pre = int(round(cfg.floor_window_s / dt))
+        # data needed after a window: later paths (a chirp length) and their main lobes for the fit
+        self._ahead = self.mf.n_chirp_dec + self.mf.main_lobe_dec + 8
+        # per-round change of an arrival time: motion, plus 100 ppm of clock drift
+        self._max_dev = cfg.max_speed_mps * self.period_s / speed_of_sound_mps + 1e-4 * self.period_s
+        self._hw0 = cfg.search_half_width_s
+        self._spread = min(cfg.max_spread_s, 0.45 * self.period_s)
+        self._n_period = int(np.ceil(self.period_s / dt))
+        # input buffer (samples) and envelope ring (decimated lags), both with the global index of element 0
+        self._buf = np.zeros(0)
+        self._buf_start = 0
+        self._env = np.zeros((self.n_speakers, 0), dtype=np.complex128)  # complex baseband correlation
+        self._env_start = 0
+        self._floor = np.zeros((self.n_speakers, 0))  # noise floor per segment (median envelope power)
+        self._floor_start = 0  # segment number of self._floor[:, 0]
+        self._valid_end: int | None = None  # decimated lag end once the stream is finished
+        self.samples_seen = 0
+        self.clipped = 0
+        self.peak_abs = 0.0
+        # association state
+        self._acq_start = 0
+        self._tracks: list[Track | None] = [None] * self.n_speakers
+        self._misses = np.zeros(self.n_speakers, dtype=np.int64)
+        self._pending: list[tuple[int, float] | None] = [None] * self.n_speakers  # unconfirmed jump
+        self._next_k: int | None = None
+        self._cached: tuple[int, list[tuple[int, int]]] | None = None
+        self._last_center: tuple[int, float] | None = None
+        self.rounds_reported = 0
+        self._level = 0.0  # envelope power of the loudest recent pick
+
+    # ------------------------------------------------------------------ input
+    def push(self, block: np.ndarray) -> list[Arrival]:
+        """Feed the next samples (any length); return arrivals of rounds completed by them."""
+        block = np.asarray(block, dtype=np.float64)
+        if block.ndim != 1:
+            raise AudioError(f"expected a mono block of samples, got shape {block.shape}")
+        if self._valid_end is not None:
+            raise RuntimeError("push() after flush()")
+        if len(block):
+            mag = np.abs(block)
+            self.clipped += int(np.count_nonzero(mag >= self.cfg.clip_level))
+            self.peak_abs = max(self.peak_abs, float(mag.max()))
+        self.samples_seen += len(block)
+        self._buf = np.concatenate([self._buf, block]) if len(self._buf) else block.copy()
+        out: list[Arrival] = []
+        while len(self._buf) >= self.mf.nfft:
+            self._segment(self._buf[:self.mf.nfft])
+            out += self._advance()
+        return out
+
+    def flush(self) -> list[Arrival]:
+        """End of stream: process the tail (zero-padded) and the rounds it completes."""
+        if self._valid_end is None:
+            n_valid = max(0, self.samples_seen - self.mf.n_chirp + 1)  # lags whose whole chirp was recorded
+            self._valid_end = -(-n_valid // self.mf.decim)
+            while self._buf_start < n_valid:
+                seg = np.zeros(self.mf.nfft)
+                seg[:len(self._buf)] = self._buf[:self.mf.nfft]
+                self._segment(seg)
+        return self._advance()
+
+    def _segment(self, seg: np.ndarray) -> None:
+        z = self.mf.baseband(seg, self._buf_start)
+        self._env = np.concatenate([self._env, z], axis=1)
+        power = z[:, ::4].real ** 2 + z[:, ::4].imag ** 2
+        self._floor = np.concatenate([self._floor, np.median(power, axis=1)[:, None]], axis=1)
+        self._buf = self._buf[self.mf.hop:]
+        self._buf_start += self.mf.hop
+
+    @property
+    def _env_end(self) -> int:
+        end = self._env_start + self._env.shape[1]
+        return end if self._valid_end is None else min(end, self._valid_end)
+
+    def _trim(self, keep_from: int) -> None:
+        cut = keep_from - self._env_start
+        if cut > 0:
+            self._env = self._env[:, cut:]
+            self._env_start = keep_from
+        drop = (keep_from - self._n_period) // self.mf.hop_dec - 1 - self._floor_start
+        if drop > 0:
+            self._floor = self._floor[:, drop:]
+            self._floor_start += drop
+
+    def _noise_floor(self, j: int, lo: int, hi: int) -> float:
+        """Largest segment floor over the period before ``hi`` (decimated lags)."""
+        seg_lo = max(0, (hi - self._n_period) // self.mf.hop_dec - self._floor_start)
+        seg_hi = min(self._floor.shape[1], hi // self.mf.hop_dec + 1 - self._floor_start)
+        return float(self._floor[j, seg_lo:seg_hi].max()) if seg_hi > seg_lo else 0.0
+
+    # ------------------------------------------------------------------ association
+    def _advance(self) -> list[Arrival]:
+        out: list[Arrival] = []
+        finished = self._valid_end is not None
+        while True:
+            if self._next_k is None:
+                if not self._acquire(finished):
+                    break
+                continue
+            if self._cached is None or self._cached[0] != self._next_k:
+                self._cached = (self._next_k, self._windows(self._next_k))
+            windows = self._cached[1]
+            need = max(hi for _, hi in windows) + self._ahead
+            if need > self._env_end and not finished:
+                break
+            if min(lo for lo, _ in windows) >= self._env_end:
+                break  # finished, and this round is past the end of the recording
+            out += self._process_round(self._next_k, windows)
+            self._cached = None
+        return out
+
+    def _acquire(self, finished: bool) -> bool:
+        """Try to find the speakers' arrival phases in the acquisition span; True on success."""
+        cfg = self.cfg
+        span = cfg.acquisition_periods * self._n_period
+        while True:
+            lo = self._acq_start - self._env_start
+            avail = self._env_end - self._acq_start
+            if avail < span and not (finished and avail > self._n_period):
+                return False
+            env = np.abs(self._env[:, lo:lo + min(span, avail)]) ** 2
+            t0 = self._acq_start * self._dt
+            phase_s, folded = fold_phases(env, t0, self._dt, self.period_s)
+            floor = np.median(folded, axis=1)
+            peak_bin = np.argmax(folded, axis=1)
+            peak = folded[np.arange(self.n_speakers), peak_bin]
+            # the other speakers' fold at that phase, times their cross-talk into this filter
+            near = scipy.ndimage.maximum_filter1d(folded, 2 * self.mf.n_chirp_dec + 1, axis=1, mode="wrap")
+            xt = (self.mf.cross_talk * near[:, peak_bin]).max(axis=0, where=~np.eye(self.n_speakers, dtype=bool),
+                                                              initial=0.0)
+            ok = (peak >= floor * 10 ** (cfg.acquisition_threshold_db / 10)) \
+                & (peak >= xt * 10 ** (cfg.crosstalk_margin_db / 10))
+            if ok.any():
+                break
+            if finished and avail <= span:
+                return False
+            self._acq_start += self._n_period
+            self._trim(self._acq_start - self._n_period)
+        start_phase, offset_s = round_start_phase(phase_s[peak_bin[ok]], self.period_s)
+        # first round: the earliest whose latest acquired window reaches into the span
+        reach = offset_s.max() + self._hw0
+        first_t = t0 + np.mod(start_phase - t0, self.period_s)
+        while first_t - self.period_s + reach >= max(t0, self._env_start * self._dt):
+            first_t -= self.period_s
+        if self._last_center is not None:  # re-acquisition: continue the count
+            k_prev, t_prev = self._last_center
+            k = k_prev + int(round((first_t - t_prev) / self.period_s))
+        else:
+            anchor = self.first_s if self.first_s is not None else np.mod(first_t, self.period_s)
+            k = int(round((first_t - anchor) / self.period_s))
+        back = cfg.acquisition_periods  # as if last seen that many rounds ago: the first window is wide
+        for j, off in zip(np.nonzero(ok)[0], offset_s):
+            self._tracks[j] = Track(k - back, first_t + off - back * self.period_s, self.period_s,
+                                    cfg.alpha, cfg.beta, self._max_dev)
+            self._misses[j] = 0
+        self._next_k = k
+        log.debug("acquired %d of %d speakers at %.3f s, first round %d", ok.sum(), self.n_speakers, first_t, k)
+        return True
+
+    def _windows(self, k: int) -> list[tuple[int, int]]:
+        """Search window [lo, hi) per speaker, decimated lags."""
+        cfg = self.cfg
+        preds = [tr.predict(k) for tr in self._tracks if tr is not None]
+        center = float(np.median(preds))
+        out = []
+        for tr in self._tracks:
+            if tr is None:
+                c, hw = center, self._spread
+            else:
+                c = tr.predict(k)
+                hw = min(self._hw0 + cfg.search_growth_s * max(0, k - tr.k - 1), self._spread)
+            out.append((int(np.floor((c - hw) / self._dt)), int(np.ceil((c + hw) / self._dt)) + 1))
+        return out
+
+    def _pick(self, j: int, k: int, lo: int, hi: int, region: np.ndarray, bound: np.ndarray, origin: int,
+              zreg: np.ndarray):
+        """Pick speaker ``j``'s first path in window [lo, hi) of ``region`` (lag ``origin`` at index 0).
+
+        Returns (Pick or None, jump): ``jump`` when the pick is a direct path earlier than the track.
+        """
+        cfg, tr = self.cfg, self._tracks[j]
+        n = region.shape[1]
+        lo, hi = max(lo, 1), min(hi, n - 1)
+        if hi <= lo:
+            return None, False
+        # noise floor: median envelope power just before the window, where this speaker's own
+        # reverberation has not started (the period median would count it as noise)
+        pre = region[j, max(0, lo - self._n_pre):lo]
+        floor = float(np.median(pre)) if len(pre) >= 16 else self._noise_floor(j, origin + lo, origin + hi)
+        # on noise-free input, the floor is bounded by the dynamic range below the loudest recent arrival
+        level = self._level or float(region[:, lo:hi].max())
+        floor = max(floor, level * 10 ** (-DYNAMIC_RANGE_DB / 10))
+        if floor <= 0:
+            return None, False
+        thr = cfg.threshold_db + (cfg.reacquire_extra_db if tr is None else 0.0)
+        expect = None
+        if tr is not None:
+            p = tr.predict(k) / self._dt - origin
+            expect = (int(np.floor(p - self._track_hw)), int(np.ceil(p + self._track_hw)) + 1)
+        clean = None
+        if cfg.clean_paths > 0:
+            def clean(peaks: list[int]) -> np.ndarray:
+                tau, amp = self.mf.fit_paths(j, zreg[j], peaks)
+                lo_c, hi_c = max(0, min(peaks) - self._lookback - 2), min(n, max(peaks) + 2)
+                m = np.arange(lo_c, hi_c)
+                res = region[j].copy()
+                r = zreg[j, lo_c:hi_c] - self.mf._interp(self.mf._ctab[j], m[:, None] - tau[None, :]) @ amp
+                res[lo_c:hi_c] = r.real ** 2 + r.imag ** 2
+                return res
+        pick = pick_first_path(region[j], lo, hi, floor, bound[j], self.mf.sidelobe[j], self._lookback, thr,
+                               cfg.first_path_rel_db, cfg.sidelobe_margin_db, expect, cfg.track_threshold_db,
+                               clean=clean, clean_margin_db=cfg.clean_margin_db, clean_paths=cfg.clean_paths)
+        if pick is None or tr is None:
+            return pick, False
+        late = (pick.index + origin) * self._dt - tr.predict(k)
+        gate = cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1)
+        if late > gate:
+            log.debug("round %d speaker %d: pick %.2f ms after the prediction, dropped", k, j, late * 1e3)
+            return None, False  # a reflection: the direct path was missed
+        return pick, late < -gate
+
+    def _process_round(self, k: int, windows: list[tuple[int, int]]) -> list[Arrival]:
+        cfg = self.cfg
+        mf = self.mf
+        base = self._env_start
+        end = self._env_end - base
+        lo_all = max(0, min(lo for lo, _ in windows) - self._lookback - self._n_pre - mf.n_chirp_dec - 2 - base)
+        hi_all = min(end, max(hi for _, hi in windows) + self._ahead - base)
+        zreg = self._env[:, lo_all:hi_all]
+        region = zreg.real ** 2 + zreg.imag ** 2
+        # cross-talk bound: other speakers' envelope (max over a chirp length) times their leakage into us
+        near = scipy.ndimage.maximum_filter1d(region, 2 * mf.n_chirp_dec + 1, axis=1, mode="nearest")
+        leak = mf.cross_talk * (1 - np.eye(self.n_speakers)) * 10 ** (cfg.crosstalk_margin_db / 10)
+        bound = (leak[:, :, None] * near[:, None, :]).max(axis=0)
+        # 1. first-path pick per speaker, gated against the track
+        picks: dict[int, tuple] = {}
+        for j, (lo, hi) in enumerate(windows):
+            pick, jump = self._pick(j, k, lo - base - lo_all, hi - base - lo_all, region, bound, base + lo_all,
+                                    zreg)
+            if pick is None:
+                self._misses[j] += 1
+                if self._tracks[j] is not None and self._misses[j] >= cfg.lost_after_rounds:
+                    self._tracks[j] = None
+                continue
+            picks[j] = (pick, jump)
+            self._level = max(self._level, float(region[j, pick.index]))
+        # a round is only believed when one of its chirps clears the blind threshold: weaker picks
+        # (track-before-detect) in a round of silence (dropped round, end of emission) are noise
+        if picks and max(p.snr_db for p, _ in picks.values()) < cfg.threshold_db:
+            for j in picks:
+                self._misses[j] += 1
+            picks = {}
+        # 2. sub-sample timing: joint fit of each first path with its strongest later paths
+        paths = {}
+        negligible = 10 ** (cfg.negligible_db / 10)
+        for j, (pick, _) in picks.items():
+            peaks = [pick.index]
+            if cfg.multipath_fit:
+                # only the later paths whose main lobe or side lobes reach the first path matter
+                p1 = region[j, pick.index]
+                for q in pick.later[:cfg.multipath_max_paths - 1]:
+                    if region[j, q] * mf.sidelobe[j, min(q - pick.index, mf.sidelobe.shape[1] - 1)] > negligible * p1:
+                        peaks.append(q)
+            paths[j] = mf.fit_paths(j, zreg[j], peaks, leading_edge=cfg.leading_edge)
+        # 3. remove the neighbours' fitted paths leaking through each filter (cross-talk), fit again
+        for _ in range(cfg.crosstalk_iterations if len(paths) > 1 else 0):
+            new_paths = {}
+            for j, (tau, amp) in paths.items():
+                p1 = region[j, int(round(tau[0]))]
+                c = int(round(tau[0]))
+                lo_n, hi_n = max(0, c - mf.n_chirp_dec), c + mf.n_chirp_dec + 1
+                leaks = [region[i, lo_n:hi_n].max() * mf.cross_talk[i, j] for i in paths if i != j]
+                if not leaks or max(leaks) <= negligible * p1:
+                    new_paths[j] = (tau, amp)  # no neighbour loud and near enough to bias this one
+                    continue
+                new_paths[j] = mf.fit_paths(j, mf.cancel_cross_talk(j, zreg[j], paths, base + lo_all),
+                                            [int(round(t)) for t in tau], start=tau, leading_edge=cfg.leading_edge)
+            paths = new_paths
+        self._level *= 0.99  # the level forgets over ~100 rounds
+        # 4. a reflection inside the first path's main lobe: fit two paths there, keep the earlier
+        if cfg.split_gain_db is not None:
+            for j, (pick, _) in picks.items():
+                tau, amp = paths[j]
+                zj = mf.cancel_cross_talk(j, zreg[j], paths, base + lo_all) if cfg.crosstalk_iterations else zreg[j]
+                noise = pick.floor / np.log(2)  # median of exponential power = ln 2 * mean
+                tau = tau.copy()
+                tau[0] = mf.split_first(j, zj, tau, amp, noise, 10 ** (cfg.split_gain_db / 10),
+                                        pick.floor * 10 ** (cfg.track_threshold_db / 10))
+                paths[j] = (tau, amp)
+        # 5. arrivals, and the tracks updated
+        out = []
+        preds = {}
+        for j, (pick, jump) in picks.items():
+            t_s = (base + lo_all + paths[j][0][0]) * self._dt
+            tr = self._tracks[j]
+            if tr is None:
+                self._tracks[j] = tr = Track(k - 1, t_s - self.period_s, self.period_s, cfg.alpha, cfg.beta,
+                                             self._max_dev)
+            preds[j] = tr.predict(k)
+            if jump:
+                # earlier than the track by more than the gate: a direct path the track missed, or a
+                # false pick; believed (and the track moved) only when the next round confirms it
+                pend = self._pending[j]
+                gate = cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1)
+                confirmed = pick.snr_db >= cfg.threshold_db + cfg.jump_extra_db or (
+                    pend is not None and k - pend[0] <= cfg.jump_confirm_rounds
+                    and abs(t_s - (pend[1] + (k - pend[0]) * tr.rate_s)) <= gate)
+                self._pending[j] = (k, t_s)
+                if not confirmed:
+                    del preds[j]
+                    self._misses[j] += 1
+                    continue
+                innovation = t_s - preds[j]
+                tr.reset(k, t_s)
+            else:
+                innovation = tr.update(k, t_s)
+            self._misses[j] = 0
+            quality = float(np.clip((pick.snr_db - cfg.threshold_db) / 20.0, 0.0, 1.0)
+                            * np.exp(-0.5 * (innovation / self._hw0) ** 2))
+            if k >= 0:
+                out.append(Arrival(k, j, t_s, pick.snr_db, quality, pick.rel_db))
+        if preds:
+            self._last_center = (k, float(np.median(list(preds.values()))))
+        if all(tr is None for tr in self._tracks):
+            # every speaker lost: acquire again from here, continuing the round count
+            self._next_k = None
+            self._acq_start = max(self._env_start, min(hi for _, hi in windows) - self._n_period)
+            return out
+        self._next_k = k + 1
+        self._cached = (k + 1, self._windows(k + 1))
+        keep = min(lo for lo, _ in self._cached[1]) - self._lookback - self._n_pre - mf.n_chirp_dec \
+            - self._n_period - 4
+        self._trim(max(self._env_start, keep))
+        if out:
+            self.rounds_reported += 1
+        return out

@@ -1,0 +1,213 @@
+"""Audio frontend: timing accuracy, first path against echoes, round association, streaming, bad audio.
+
+Synthetic recordings (``frontend.synth``): chirps of the default bank at exact
+fractional delays (applied in the frequency domain), optional echoes and noise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+from fgslam.cli.main import main as cli_main
+from fgslam.errors import AudioError
+from fgslam.tools.dataset import Audio, Chirp, Dataset, Emission, Speaker, load_dataset, save_dataset
+from frontend.chirps import cross_talk_db, design_bank, waveform
+from frontend.config import FrontendConfig
+from frontend.matched import MatchedFilterBank
+from frontend.pipeline import detect
+from frontend.stream import StreamingDetector
+from frontend.synth import noise_sigma, place, recording
+
+FS_HZ = 48000
+PERIOD_S = 0.1
+#: noise-free timing tolerance (integer and fractional delays)
+CLEAN_TOL_S = 1e-6
+#: noise-free timing tolerance with a reflection 2 ms after the direct path, stronger than it
+ECHO_TOL_S = 5e-6
+#: streaming vs batch
+STREAM_TOL_S = 1e-6
+#: range accuracy at 20 dB in-band SNR (per-chirp band), median, m
+NOISY_MEDIAN_M = 0.005
+
+BANK = design_bank(4)
+CHIRPS = [waveform(c, FS_HZ) for c in BANK]
+
+
+def schedule(n_rounds: int, first_s: float = 0.1, drift_ppm: float = 0.0, seed: int = 0) -> np.ndarray:
+    """(n_rounds, 4) arrival times: speakers 3..42 ms away (fractional samples), moving slowly.
+
+    The speakers' chirps do not overlap in time (13 ms apart, chirps 10 ms), so the
+    neighbours' cross-talk (-31 dB) does not touch the noise-free tolerance.
+    """
+    rng = np.random.default_rng(seed)
+    k = np.arange(n_rounds)[:, None]
+    base = np.array([0.0031, 0.0161, 0.0292, 0.0419]) + rng.uniform(0, 1 / FS_HZ, 4)
+    motion = 0.0004 * np.sin(2 * np.pi * k / 50 + np.arange(4))
+    return first_s + k * PERIOD_S * (1 + drift_ppm * 1e-6) + base + motion
+
+
+def run(x: np.ndarray, first_s: float | None = 0.1, block: int | None = None, cfg: FrontendConfig | None = None):
+    det = StreamingDetector(CHIRPS, FS_HZ, cfg, period_s=PERIOD_S, first_s=first_s)
+    block = block or len(x)
+    out = []
+    for s in range(0, len(x), block):
+        out += det.push(x[s:s + block])
+    return out + det.flush()
+
+
+def as_table(found) -> dict[tuple[int, int], float]:
+    return {(a.round, a.speaker): a.t_s for a in found}
+
+
+def errors(found, truth: np.ndarray) -> np.ndarray:
+    return np.array([a.t_s - truth[a.round, a.speaker] for a in found])
+
+
+def test_matched_filter_recovers_integer_and_fractional_delays():
+    mf = MatchedFilterBank(CHIRPS, FS_HZ)
+    n = 3 * mf.nfft
+    for delay in (4000.0, 4000.25, 4000.5, 12345.73):
+        x = np.zeros(n)
+        place(x, CHIRPS[2], delay)
+        env = np.concatenate([mf.correlate(np.pad(x, (0, mf.nfft))[s:s + mf.nfft])
+                              for s in range(0, n, mf.hop)], axis=1)[2]
+        i = int(np.argmax(env))
+        t_s = (i + mf.refine(2, env, i)) * mf.dt_s
+        assert abs(t_s - delay / FS_HZ) < CLEAN_TOL_S
+
+
+def test_clean_recording_all_rounds_exact():
+    truth = schedule(30)
+    found = run(recording(CHIRPS, FS_HZ, truth, 3.3))
+    assert sorted(as_table(found)) == [(k, j) for k in range(30) for j in range(4)]
+    assert np.max(np.abs(errors(found, truth))) < CLEAN_TOL_S
+
+
+def test_echo_stronger_than_direct_path_yields_direct_path():
+    truth = schedule(20)
+    echoes = [[(0.002, 2.0), (0.0045, 1.2)]] * 4  # reflections 69 cm and 154 cm longer, louder than direct
+    found = run(recording(CHIRPS, FS_HZ, truth, 2.3, echoes=echoes))
+    assert len(found) == 80
+    assert np.max(np.abs(errors(found, truth))) < ECHO_TOL_S
+    assert min(a.rel_db for a in found) < -5.0  # the pick was not the strongest peak
+
+
+def test_noisy_accuracy_and_snr():
+    truth = schedule(40)
+    sigma = noise_sigma(CHIRPS[0], FS_HZ, abs(BANK[0].f1_hz - BANK[0].f0_hz), 20.0)
+    found = run(recording(CHIRPS, FS_HZ, truth, 4.3, noise_std=sigma, seed=3))
+    assert len(found) == 160
+    assert np.median(np.abs(errors(found, truth))) * 343.0 < NOISY_MEDIAN_M
+    snr = np.array([a.snr_db for a in found])
+    assert 25.0 < np.median(snr) < 45.0  # 20 dB in-band plus the chirp's time-bandwidth gain (~12 dB)
+
+
+def test_missed_chirps_and_dropped_round():
+    truth = schedule(40)
+    played = truth.copy()
+    played[5, 1] = played[17, 3] = played[30, 0] = np.nan  # missed chirps
+    played[22, :] = np.nan  # a dropped round
+    found = run(recording(CHIRPS, FS_HZ, played, 4.3))
+    expect = {(k, j) for k in range(40) for j in range(4) if np.isfinite(played[k, j])}
+    assert set(as_table(found)) == expect
+    assert np.max(np.abs(errors(found, truth))) < CLEAN_TOL_S
+
+
+@pytest.mark.parametrize("first_s", [0.1 + 0.45 * PERIOD_S, 0.1 - 0.45 * PERIOD_S, None])
+def test_round_numbering_with_rough_or_unknown_first_s(first_s):
+    truth = schedule(20, first_s=0.1)
+    found = run(recording(CHIRPS, FS_HZ, truth, 2.3), first_s=first_s)
+    # with first_s None, round 0 is the first period of the recording: emission 0.1 s is in period 1
+    shift = 1 if first_s is None else 0
+    assert {(k + shift, j) for k in range(20) for j in range(4)} == set(as_table(found))
+
+
+def test_clock_drift_over_long_recording_keeps_numbering():
+    n = 600  # 60 s at 300 ppm: the schedule slips 18 ms, far more than a search window's growth
+    truth = schedule(n, drift_ppm=300.0)
+    found = run(recording(CHIRPS, FS_HZ, truth, n * PERIOD_S + 0.3))
+    assert len(found) == 4 * n
+    assert np.max(np.abs(errors(found, truth))) < CLEAN_TOL_S
+
+
+def test_streaming_equals_batch():
+    truth = schedule(30)
+    sigma = noise_sigma(CHIRPS[0], FS_HZ, abs(BANK[0].f1_hz - BANK[0].f0_hz), 5.0)
+    x = recording(CHIRPS, FS_HZ, truth, 3.3, echoes=[[(0.0015, 0.8)]] * 4, noise_std=sigma, seed=5)
+    batch, stream = run(x), run(x, block=4096)
+    assert [(a.round, a.speaker) for a in batch] == [(a.round, a.speaker) for a in stream]
+    assert np.max(np.abs(np.array([a.t_s for a in batch]) - [a.t_s for a in stream])) < STREAM_TOL_S
+
+
+def test_streaming_reports_rounds_promptly():
+    truth = schedule(30)
+    x = recording(CHIRPS, FS_HZ, truth, 3.3)
+    det = StreamingDetector(CHIRPS, FS_HZ, period_s=PERIOD_S, first_s=0.1)
+    cfg = det.cfg
+    latency = []
+    for s in range(0, len(x), 4096):
+        for a in det.push(x[s:s + 4096]):
+            if a.speaker == 3:
+                latency.append((s + 4096) / FS_HZ - a.t_s)
+    bound = (cfg.nfft + 4096) / FS_HZ + cfg.search_half_width_s + 0.011
+    assert len(latency) > 20 and max(latency[5:]) < bound
+
+
+def test_bank_cross_talk_is_low():
+    for n in (4, 6):
+        xt = cross_talk_db(design_bank(n), FS_HZ)
+        assert np.all(xt[~np.eye(n, dtype=bool)] < -25.0)
+
+
+# ---------------------------------------------------------------------------- datasets and bad audio
+def make_dataset(root, x: np.ndarray, fs_hz: int = FS_HZ, channels: int = 1, channel: int = 0,
+                 chirps: list[Chirp] | None = None) -> Dataset:
+    root.mkdir(parents=True, exist_ok=True)
+    data = x[:, None] if channels == 1 else np.stack([x if c == channel else 0.01 * np.random.default_rng(c)
+                                                      .normal(size=len(x)) for c in range(channels)], axis=1)
+    sf.write(str(root / "audio.flac"), data, fs_hz, subtype="PCM_24")
+    ds = Dataset(name="t", dimension=2, speakers=[Speaker(id=f"S{j}", chirp=c) for j, c in enumerate(chirps or BANK)],
+                 audio=Audio(path=root / "audio.flac", channel=channel),
+                 emission=Emission(period_s=PERIOD_S, first_s=0.1))
+    save_dataset(ds, root)
+    return load_dataset(root)
+
+
+def test_detect_dataset_and_cli(tmp_path):
+    truth = schedule(20)
+    x = 0.2 * recording(CHIRPS, FS_HZ, truth, 2.3)
+    ds = make_dataset(tmp_path / "d", x)
+    arr = detect(ds, progress=False)
+    assert len(arr) == 80 and np.max(np.abs(arr.t_s - truth[arr.round, arr.speaker])) < 2 * CLEAN_TOL_S
+    assert cli_main(["detect", str(tmp_path / "d"), "--no-progress"]) == 0
+    back = load_dataset(tmp_path / "d").arrivals
+    assert back is not None and np.allclose(back.t_s, arr.t_s, atol=1e-9) and back.snr_db is not None
+    assert cli_main(["detect", str(tmp_path / "d"), "--no-progress"]) == 2  # refuses to overwrite
+    assert cli_main(["detect", str(tmp_path / "d"), "--no-progress", "--force"]) == 0
+
+
+def test_bad_audio_clear_errors(tmp_path):
+    truth = schedule(10)
+    x = 0.2 * recording(CHIRPS, FS_HZ, truth, 1.3)
+    with pytest.raises(AudioError, match="silent"):
+        detect(make_dataset(tmp_path / "silent", np.zeros_like(x)), progress=False)
+    with pytest.raises(AudioError, match="clipped"):
+        detect(make_dataset(tmp_path / "clip", np.clip(20 * x, -1, 1)), progress=False)
+    # wrong channel: the chirps are on channel 1, the dataset says 0 (which holds faint noise)
+    ds = make_dataset(tmp_path / "chan", x, channels=2, channel=1)
+    ds.audio.channel = 0
+    with pytest.raises(AudioError, match="no chirp .* channel 0"):
+        detect(ds, progress=False)
+    # a chirp file at another rate than the recording
+    sf.write(str(tmp_path / "chirp.wav"), CHIRPS[0], 44100)
+    bad = Chirp(kind="file", file="chirp.wav")
+    with pytest.raises(AudioError, match="sample rate 44100"):
+        waveform(bad, FS_HZ, tmp_path)
+    root = tmp_path / "rate"
+    root.mkdir()
+    sf.write(str(root / "chirp.wav"), CHIRPS[0], 44100)
+    with pytest.raises(AudioError, match="sample rate 44100"):
+        make_dataset(root, x, chirps=[bad] + BANK[1:])
+    assert cli_main(["detect", str(tmp_path / "silent"), "--no-progress"]) == 2
