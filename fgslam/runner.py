@@ -11,6 +11,7 @@ and the benchmarks call for each run:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -30,14 +31,19 @@ def config_sections() -> dict[str, type]:
     """Every section a run configuration may hold, with its dataclass (defaults in code)."""
     from fgslam.backend.pairwise import PairwiseConfig
     from fgslam.backend.solve import SECTIONS as GRAPH_SECTIONS
+    from fgslam.online.session import OnlineConfig
     from fgslam.pf.slam import PfConfig
     from frontend.config import FrontendConfig
 
-    return {"frontend": FrontendConfig, **GRAPH_SECTIONS, "pairwise": PairwiseConfig, "pf": PfConfig}
+    return {"frontend": FrontendConfig, **GRAPH_SECTIONS, "pairwise": PairwiseConfig, "pf": PfConfig,
+            "online": OnlineConfig}
 
 
 def load_run_config(config: dict | str | Path | None, where: str = "config") -> dict[str, Any]:
-    """The typed sections of a run configuration: a TOML file, a parsed document, or None for defaults."""
+    """The typed sections of a run configuration: a TOML file, a parsed document, already typed
+    sections (missing ones get their defaults), or None for defaults."""
+    if isinstance(config, dict) and config and all(dataclasses.is_dataclass(v) for v in config.values()):
+        return {name: config.get(name) or cls() for name, cls in config_sections().items()}
     if isinstance(config, (str, Path)):
         where, config = str(config), read_toml(config)
     return load_sections(config or {}, config_sections(), where)

@@ -22,7 +22,7 @@ def test_every_command_has_help(capsys):
     sub = next(a for a in parser._actions if a.dest == "command")
     assert {"simulate", "info", "validate"} <= set(sub.choices)
     for name, p in sub.choices.items():
-        text = p.format_help()
+        assert "usage:" in p.format_help()
         assert p.description, name
         for action in p._actions:
             if action.option_strings and action.dest != "help":

@@ -6,7 +6,6 @@ file and the line or key at fault.
 
 from __future__ import annotations
 
-import textwrap
 from pathlib import Path
 
 import numpy as np
