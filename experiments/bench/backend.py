@@ -1,0 +1,186 @@
+"""Benchmark of the factor-graph backend (batch LM and iSAM2), end to end from audio.
+
+Cases: simulated 2D rooms (6 m x 4.5 m x 3 m; RT60 0.15-0.5 s, SNR 5-20 dB, 4-6
+speakers, with and without 0.3 ms output latencies, with and without odometry)
+and the 3D hall (8 m x 6 m x 3 m, 6 speakers, RT60 0.5 s). Each dataset goes
+through the frontend (``frontend.pipeline.detect``) and then both backends; no
+ground truth is used except to score. Printed per case: speaker error (median,
+max), trajectory RMSE (raw, and after rigid alignment), batch time, iSAM2
+update time (median, p95, max), and the largest iSAM2-vs-batch difference.
+
+Scaling: synthetic arrivals (``fgslam.backend.synthetic``, 4 speakers, 0.1 s
+rounds) at 1k / 5k / 10k rounds: batch solve time (LM only, and whole run),
+iSAM2 update median / p95 / max, and the median update time of the first and
+the last 1000 updates (the per-update cost must not grow).
+
+Simulated datasets and their arrivals are cached in /tmp/fgslam-bench-cache.
+
+    python experiments/bench/backend.py            # all cases + scaling 1k/5k/10k
+    python experiments/bench/backend.py --quick    # two cases + scaling 1k
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import numpy as np  # noqa: E402
+
+from fgslam.backend.graph import GraphConfig  # noqa: E402
+from fgslam.backend.solve import Isam2Config, solve_batch, solve_isam2  # noqa: E402
+from fgslam.backend.synthetic import SyntheticConfig, make_dataset  # noqa: E402
+from fgslam.tools.dataset import ARRIVALS, load_dataset, save_arrivals  # noqa: E402
+from fgslam.tools.results import compute_metrics  # noqa: E402
+
+CACHE = Path("/tmp/fgslam-bench-cache")
+TARGETS = ("targets: 2D speaker median <= 2 cm, max <= 5 cm, trajectory RMSE <= 3 cm; 3D hall speaker median "
+           "<= 5 cm, max <= 10 cm, RMSE <= 5 cm; iSAM2 within 1 cm of batch; batch 10k x 4 <= 5 s; "
+           "iSAM2 update median <= 2 ms, p95 <= 10 ms at 10k, flat from 1k to 10k")
+
+
+@dataclass
+class Case:
+    name: str
+    dimension: int = 2
+    rt60_s: float = 0.3
+    snr_db: float = 20.0
+    speakers: int = 4
+    latency_ms: float = 0.0
+    odometry: bool = True
+    known_speakers: int = 1
+    seed: int = 1
+
+
+CASES = [
+    Case("2d-rt0.15-snr20", rt60_s=0.15, snr_db=20),
+    Case("2d-rt0.3-snr10", rt60_s=0.3, snr_db=10),
+    Case("2d-rt0.5-snr5", rt60_s=0.5, snr_db=5),
+    Case("2d-rt0.5-snr5-lat", rt60_s=0.5, snr_db=5, latency_ms=0.3),
+    Case("2d-6spk-rt0.3-snr10-lat", rt60_s=0.3, snr_db=10, speakers=6, latency_ms=0.3),
+    Case("2d-5spk-rt0.5-snr5-noodo", rt60_s=0.5, snr_db=5, speakers=5, odometry=False, known_speakers=3),
+    Case("2d-4spk-rt0.3-snr10-noodo-lat", rt60_s=0.3, snr_db=10, odometry=False, known_speakers=3, latency_ms=0.3),
+    Case("3d-hall-6spk-rt0.5", dimension=3, rt60_s=0.5, snr_db=20, speakers=6),
+]
+QUICK = ["2d-rt0.5-snr5", "3d-hall-6spk-rt0.5"]
+
+
+def dataset(case: Case, duration_s: float):
+    """The case's simulated dataset with frontend arrivals (both cached); frontend time or 0 when cached."""
+    from fgslam.sim import Scenario, simulate
+    from frontend.pipeline import detect
+
+    path = CACHE / f"be_{case.name}_d{duration_s:g}_s{case.seed}"
+    if not (path / "dataset.toml").is_file():
+        room = [8.0, 6.0, 3.0] if case.dimension == 3 else [6.0, 4.5, 3.0]
+        sc = Scenario(seed=case.seed, dimension=case.dimension, rt60_s=case.rt60_s, snr_db=case.snr_db,
+                      speakers=case.speakers, room_m=room, duration_s=duration_s, latency_ms=case.latency_ms,
+                      odometry=case.odometry, known_speakers=case.known_speakers)
+        simulate(sc, path, progress=False)
+    ds = load_dataset(path)
+    arrivals = path / "frontend_arrivals" / ARRIVALS
+    t_fe = 0.0
+    if arrivals.is_file():
+        from fgslam.tools.dataset import _load_arrivals
+
+        ds.arrivals = _load_arrivals(arrivals, ARRIVALS, ds.speaker_ids, with_snr=True)
+    else:
+        t0 = time.perf_counter()
+        ds.arrivals = detect(ds, None, progress=False)
+        t_fe = time.perf_counter() - t0
+        arrivals.parent.mkdir(exist_ok=True)
+        save_arrivals(ds.arrivals, ds.speaker_ids, arrivals)
+    return ds, t_fe
+
+
+def run_case(case: Case, duration_s: float, truth_arrivals: bool = False) -> dict:
+    ds, t_fe = dataset(case, duration_s)
+    if truth_arrivals:  # diagnostic only: the backend on exact arrivals isolates it from the frontend
+        ds.arrivals = ds.truth.arrivals
+    cfg = {"graph": GraphConfig(estimate_latency=case.latency_ms > 0), "isam2": Isam2Config(progress=False)}
+    t0 = time.perf_counter()
+    batch = solve_batch(ds, cfg)
+    t_batch = time.perf_counter() - t0
+    isam = solve_isam2(ds, cfg)
+    mb, mi = compute_metrics(ds, batch), compute_metrics(ds, isam)
+    diff = max(float(np.linalg.norm(batch.position_m - isam.position_m, axis=1).max()),
+               max(float(np.linalg.norm(batch.speakers[s] - isam.speakers[s])) for s in batch.speakers
+                   if s in isam.speakers))
+    return {"case": case.name, "frontend_s": t_fe,
+            "spk_med": mb["speaker_error"]["median_m"], "spk_max": mb["speaker_error"]["max_m"],
+            "rmse": mb["trajectory"]["rmse_m"], "rmse_al": mb["trajectory_aligned"]["rmse_m"],
+            "i_spk_max": mi["speaker_error"]["max_m"], "i_rmse": mi["trajectory"]["rmse_m"],
+            "batch_s": t_batch, "upd": isam.info["update_ms"], "diff": diff}
+
+
+def scaling(n_rounds: int) -> dict:
+    ds, _ = make_dataset(SyntheticConfig(seed=11, duration_s=n_rounds * 0.1 + 0.25, arrival_sigma_s=10e-6))
+    t0 = time.perf_counter()
+    batch = solve_batch(ds, {})
+    t_batch = time.perf_counter() - t0
+    isam = solve_isam2(ds, {"isam2": Isam2Config(progress=False)})
+    mb, mi = compute_metrics(ds, batch), compute_metrics(ds, isam)
+    u = isam.info["update_ms"]
+    return {"rounds": batch.info["n_rounds"], "lm_s": batch.info["solve_s"], "batch_s": t_batch,
+            "rmse": mb["trajectory"]["rmse_m"], "i_rmse": mi["trajectory"]["rmse_m"], "upd": u,
+            "first_1k": u["median_per_1000"][0], "last_1k": u["median_per_1000"][-1]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="two cases and the 1k scaling run")
+    ap.add_argument("--duration-s", type=float, default=30.0, help="simulated recording length (default 30 s)")
+    ap.add_argument("--no-scaling", action="store_true", help="skip the 1k/5k/10k scaling run")
+    ap.add_argument("--no-cases", action="store_true", help="only the scaling run")
+    ap.add_argument("--truth-arrivals", action="store_true",
+                    help="diagnostic: feed the backend groundtruth/arrivals.csv instead of the frontend's output "
+                         "(not an end-to-end result)")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    CACHE.mkdir(parents=True, exist_ok=True)
+    cases = [c for c in CASES if (not args.quick or c.name in QUICK) and not args.no_cases]
+    source = "ground-truth arrivals (diagnostic)" if args.truth_arrivals else "end to end from audio"
+    if cases:
+        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings); {TARGETS}\n")
+    head = (f"{'case':<32}{'spk med':>9}{'spk max':>9}{'RMSE':>8}{'RMSE al':>9}{'iS spk':>8}{'iS RMSE':>9}"
+            f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}")
+    if cases:
+        print(head + "\n" + "-" * len(head))
+    for case in cases:
+        r = run_case(case, args.duration_s, args.truth_arrivals)
+        u = r["upd"]
+        print(f"{r['case']:<32}{r['spk_med'] * 100:>7.2f}cm{r['spk_max'] * 100:>7.2f}cm{r['rmse'] * 100:>6.2f}cm"
+              f"{r['rmse_al'] * 100:>7.2f}cm{r['i_spk_max'] * 100:>6.2f}cm{r['i_rmse'] * 100:>7.2f}cm"
+              f"{r['diff'] * 100:>6.2f}cm{r['batch_s']:>7.2f}s{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}",
+              flush=True)
+    if args.no_scaling:
+        return
+    if cases:
+        # the scaling run in a fresh process: after the audio cases (frontend, 3D) the same process
+        # measured iSAM2 updates several times slower, which is not the backend's cost
+        import subprocess
+
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--no-cases"] + (["--quick"] if args.quick else [])
+        subprocess.run(cmd, check=True)
+        return
+    print("\nscaling (synthetic arrivals, 4 speakers, 10 us timing noise, odometry)")
+    head = (f"{'rounds':>8}{'LM':>8}{'batch':>8}{'RMSE':>8}{'iS RMSE':>9}{'upd med':>9}{'p95':>7}{'max':>7}"
+            f"{'first 1k':>10}{'last 1k':>9}")
+    print(head + "\n" + "-" * len(head))
+    for n in ([1000] if args.quick else [1000, 5000, 10000]):
+        r = scaling(n)
+        u = r["upd"]
+        print(f"{r['rounds']:>8}{r['lm_s']:>7.2f}s{r['batch_s']:>7.2f}s{r['rmse'] * 100:>6.2f}cm"
+              f"{r['i_rmse'] * 100:>7.2f}cm{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}"
+              f"{r['first_1k']:>8.2f}ms{r['last_1k']:>7.2f}ms", flush=True)
+
+
+if __name__ == "__main__":
+    main()

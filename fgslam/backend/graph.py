@@ -1,0 +1,424 @@
+"""The factor graph of the round model: variables, factors, priors and the frame.
+
+Variables: ``X(i)`` receiver pose of round i (Pose2 in 2D, Pose3 in 3D), ``L(j)``
+speaker position, ``B(i)`` round emission offset ``b_i`` in metres (c times
+seconds), ``D(j)`` per-speaker output latency ``d_j`` in metres, and, only when
+latencies are estimated, ``C(i*J + j)`` the combined offset ``b_i + d_j`` of one
+arrival. Factors (all C++, no Python callbacks):
+
+* arrival: ``gtsam.RangeFactorWithTransformBias2D/3D`` -- error
+  ``|x_i (+) body_T_sensor - l_j| + bias - z``; ``body_T_sensor`` carries the
+  microphone's motion between the pose time and the arrival (from odometry);
+  robust (Huber/Cauchy) against echoes;
+* emitter clock ``"stable"``: the offset's second difference is small (constant
+  drift plus a random walk), a linear factor on ``B(i-2), B(i-1), B(i)``;
+* latency: ``C(i*J+j) - B(i) - D(j) = 0``, a tight linear factor;
+* motion: odometry ``BetweenFactor``s, or a random walk with a weak heading prior;
+* frame: known speakers, the ``[start]`` prior, and gauge priors on ``X(0)`` for
+  what neither fixes (the map frame is then the odometry frame).
+
+Linear factors are ``gtsam.LinearContainerFactor`` around a JacobianFactor (exact,
+since they are linear).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Literal
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, C, D, L, S, X
+
+from fgslam.backend.measurements import Rounds, rotation
+from fgslam.errors import ConfigError, SolverError
+from fgslam.tools.dataset import Dataset
+
+log = logging.getLogger(__name__)
+
+TIGHT_SIGMA = 1e-4  #: sigma of priors that fix a gauge or an exactly known value (m or rad)
+LINK_SIGMA_M = 1e-5  #: sigma of the exact link C = B + D, m
+
+
+@dataclass
+class GraphConfig:
+    """Section ``[graph]``: measurement and motion models of the factor graph."""
+
+    range_sigma_m: float = 0.003
+    robust: Literal["huber", "cauchy", "none"] = "cauchy"
+    robust_k: float = 2.0
+    clock: Literal["dataset", "stable", "unknown"] = "dataset"
+    clock_sigma_m: float = 1e-4
+    estimate_latency: bool = False
+    reference_speaker: str = ""
+    latency_prior_m: float = 0.5
+    use_odometry: bool = True
+    odometry_sigma_per_m: float | None = None
+    odometry_sigma_yaw_per_m: float | None = None
+    odometry_floor_m: float = 0.002
+    odometry_floor_rad: float = 0.002
+    motion_sigma_mps: float = 1.0
+    min_speaker_arrivals: int = 10
+    max_speaker_sigma_m: float = 1.0
+    max_iterations: int = 100
+    relative_tol: float = 1e-3
+    pose_covariance: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("range_sigma_m", "robust_k", "clock_sigma_m", "latency_prior_m", "odometry_floor_m",
+                     "odometry_floor_rad", "motion_sigma_mps", "max_speaker_sigma_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"[graph] {name} = {getattr(self, name)!r}, expected a positive number")
+        for name in ("odometry_sigma_per_m", "odometry_sigma_yaw_per_m"):
+            v = getattr(self, name)
+            if v is not None and v < 0:
+                raise ConfigError(f"[graph] {name} = {v!r}, expected a number >= 0")
+        if self.max_iterations < 1 or self.min_speaker_arrivals < 1:
+            raise ConfigError("[graph] max_iterations and min_speaker_arrivals must be at least 1")
+
+
+@dataclass
+class State:
+    """Values of all variables as arrays (map or odometry frame).
+
+    ``position_m`` (K, d), ``yaw_rad`` (K,), ``speakers_m`` (J, d) (NaN where not
+    mapped), ``bias_m`` (K,), ``latency_m`` (J,).
+    """
+
+    position_m: np.ndarray
+    yaw_rad: np.ndarray
+    speakers_m: np.ndarray
+    bias_m: np.ndarray
+    latency_m: np.ndarray
+
+    def copy(self) -> "State":
+        return State(*(np.array(a, copy=True) for a in (self.position_m, self.yaw_rad, self.speakers_m,
+                                                          self.bias_m, self.latency_m)))
+
+
+class Problem:
+    """One dataset's graph: decides the model (clock, latency, frame) once, builds factors on demand.
+
+    Parameters
+    ----------
+    ds : Dataset
+    rounds : Rounds
+    cfg : GraphConfig
+    """
+
+    def __init__(self, ds: Dataset, rounds: Rounds, cfg: GraphConfig):
+        self.ds, self.rounds, self.cfg = ds, rounds, cfg
+        self.d = ds.dimension
+        self.J = len(ds.speakers)
+        self.clock = ds.emission.clock if cfg.clock == "dataset" else cfg.clock
+        self.has_odometry = rounds.odo_position_m is not None
+        self.known = np.array([s.position is not None for s in ds.speakers])
+        counts = np.bincount(rounds.speaker, minlength=self.J)
+        #: speakers in the graph: known ones, and unknown ones heard often enough to be mapped
+        self.active = self.known | (counts >= cfg.min_speaker_arrivals)
+        for j in np.nonzero(~self.active)[0]:
+            log.warning("speaker '%s': only %d arrivals (< min_speaker_arrivals = %d), not mapped",
+                        ds.speakers[j].id, counts[j], cfg.min_speaker_arrivals)
+        self.ref = self._reference()
+        has_known_latency = np.array([s.latency_s is not None for s in ds.speakers])
+        self.latency_free = (np.zeros(self.J, bool) if not cfg.estimate_latency
+                             else self.active & ~has_known_latency)
+        self.latency_free[self.ref] = False
+        keep = self.active[rounds.speaker]
+        self.m_idx = np.nonzero(keep)[0]  # arrivals used
+        self.mark = np.zeros(len(rounds.range_m), bool)
+        self.mark[self.m_idx] = True
+        base = gtsam.noiseModel.Isotropic.Sigma(1, cfg.range_sigma_m)
+        self._range_noise = _robust(cfg, base)
+        #: the initial windows use Huber: convex, so a far-off start cannot let a speaker run away
+        #: (a redescending kernel such as Cauchy gives far residuals almost no weight)
+        self._range_noise_init = _robust(GraphConfig(robust="huber", robust_k=cfg.robust_k), base)
+        self._link_noise = gtsam.noiseModel.Isotropic.Sigma(1, LINK_SIGMA_M)
+        self._zero = gtsam.Values()  # linearisation point of the linear factors
+        self._zero_keys: set[int] = set()
+        self._range_cls = gtsam.RangeFactorWithTransformBias2D if self.d == 2 else gtsam.RangeFactorWithTransformBias3D
+        # per-round slices of the (round-sorted) arrivals
+        self.m_start = np.searchsorted(rounds.round_idx, np.arange(len(rounds) + 1))
+        self.odo_sigma_per_m, self.odo_sigma_yaw_per_m = self._odometry_noise()
+        #: the [start] prior is the receiver position where odometry begins; S(0) is that pose, tied to X(0)
+        self.start_delta = None
+        if ds.start is not None and self.has_odometry:
+            odo = ds.odometry
+            yaw0 = 0.0 if odo.yaw_rad is None else float(odo.yaw_rad[0])
+            a = self.pose(rounds.odo_position_m[0], rounds.odo_yaw_rad[0])
+            self.start_delta = a.between(self.pose(odo.position_m[0], yaw0))
+
+    # ------------------------------------------------------------------ model decisions
+    def _reference(self) -> int:
+        ids = self.ds.speaker_ids
+        if self.cfg.reference_speaker:
+            if self.cfg.reference_speaker not in ids:
+                raise ConfigError(f"[graph] reference_speaker = '{self.cfg.reference_speaker}', expected one of "
+                                  + ", ".join(ids))
+            return ids.index(self.cfg.reference_speaker)
+        known = np.nonzero(self.known)[0]
+        if len(known):
+            return int(known[0])
+        counts = np.bincount(self.rounds.speaker, minlength=self.J)
+        return int(np.argmax(counts))
+
+    def _odometry_noise(self) -> tuple[float, float]:
+        on = self.ds.odometry_noise
+        s = self.cfg.odometry_sigma_per_m
+        y = self.cfg.odometry_sigma_yaw_per_m
+        if s is None:
+            s = on.sigma_per_m if on is not None and on.sigma_per_m is not None else 0.03
+        if y is None:
+            y = on.sigma_yaw_per_m if on is not None and on.sigma_yaw_per_m is not None else 0.02
+        return s, y
+
+    def bias_key(self, i: int, j: int) -> int:
+        return C(i * self.J + j) if self.latency_free[j] else B(i)
+
+    def velocity_offsets(self, st: State, i0: int, i1: int) -> None:
+        """Without odometry: sensor offsets of rounds [i0, i1) from the velocity of ``st`` (central differences).
+
+        The microphone moves between the pose time and each arrival; odometry gives
+        that motion, otherwise the estimated trajectory does (constant velocity).
+        """
+        if self.has_odometry or len(self.rounds) < 2:
+            return
+        r = self.rounds
+        n = len(r)
+        i = np.arange(i0, i1)
+        lo, hi = np.maximum(i - 1, 0), np.minimum(i + 1, n - 1)
+        hi = np.where(hi >= i1, i, hi) if i1 < n else hi  # no look-ahead past the last known round
+        lo = np.where(lo == hi, np.maximum(hi - 1, 0), lo)
+        dt = r.t_s[hi] - r.t_s[lo]
+        v = (st.position_m[hi] - st.position_m[lo]) / np.where(dt > 0, dt, np.inf)[:, None]
+        m = np.arange(self.m_start[i0], self.m_start[i1])
+        k = r.round_idx[m] - i0
+        rot = rotation(st.yaw_rad[r.round_idx[m]], self.d)
+        r.sensor_offset_m[m] = np.einsum("nji,nj->ni", rot, v[k] * r.dt_s[m][:, None])
+
+    def start_position(self, st: State) -> np.ndarray:
+        """Receiver position at the start prior's time in the frame of ``st``."""
+        x0 = self.pose(st.position_m[0], st.yaw_rad[0])
+        p = x0 if self.start_delta is None else x0.compose(self.start_delta)
+        return np.array([p.x(), p.y()]) if self.d == 2 else np.asarray(p.translation())
+
+    def anchors(self) -> list[tuple[str, np.ndarray]]:
+        """Points with a known map position: known speakers, and the start prior (as 'start')."""
+        out = [(s.id, s.position) for s in self.ds.speakers if s.position is not None]
+        if self.ds.start is not None:
+            out.append(("start", self.ds.start.position))
+        return out
+
+    def rotation_anchored(self) -> bool:
+        """True when the known points fix the heading of the map frame (two distinct points in xy)."""
+        pts = np.array([p for _, p in self.anchors()]) if self.anchors() else np.zeros((0, self.d))
+        return len(pts) >= 2 and np.ptp(pts[:, :2], axis=0).max() > 0.05
+
+    # ------------------------------------------------------------------ values
+    def pose(self, position: np.ndarray, yaw: float):
+        if self.d == 2:
+            return gtsam.Pose2(float(position[0]), float(position[1]), float(yaw))
+        return gtsam.Pose3(gtsam.Rot3.Yaw(float(yaw)), gtsam.Point3(*map(float, position)))
+
+    def values(self, st: State, i0: int, i1: int, with_globals: bool) -> gtsam.Values:
+        """Values of rounds [i0, i1) (and of speakers and latencies when ``with_globals``)."""
+        v = gtsam.Values()
+        for i in range(i0, i1):
+            v.insert(X(i), self.pose(st.position_m[i], st.yaw_rad[i]))
+            v.insert(B(i), float(st.bias_m[i]))
+            for m in range(self.m_start[i], self.m_start[i + 1]):
+                j = self.rounds.speaker[m]
+                if self.mark[m] and self.latency_free[j]:
+                    v.insert(C(i * self.J + j), float(st.bias_m[i] + st.latency_m[j]))
+        if with_globals:
+            if self.start_delta is not None:
+                v.insert(S(0), self.pose(st.position_m[0], st.yaw_rad[0]).compose(self.start_delta))
+            for j in np.nonzero(self.active)[0]:
+                v.insert(L(j), st.speakers_m[j].astype(float))
+                if self.latency_free[j]:
+                    v.insert(D(j), float(st.latency_m[j]))
+        return v
+
+    def state(self, v: gtsam.Values, n: int, previous: State | None = None) -> State:
+        """Arrays of the first ``n`` rounds from ``v`` (speakers not in ``v`` from ``previous`` or NaN)."""
+        pos = np.zeros((n, self.d))
+        yaw = np.zeros(n)
+        bias = np.zeros(n)
+        for i in range(n):
+            if self.d == 2:
+                p = v.atPose2(X(i))
+                pos[i] = (p.x(), p.y())
+                yaw[i] = p.theta()
+            else:
+                p = v.atPose3(X(i))
+                pos[i] = p.translation()
+                yaw[i] = p.rotation().yaw()
+            bias[i] = v.atDouble(B(i))
+        spk = np.full((self.J, self.d), np.nan) if previous is None else previous.speakers_m.copy()
+        lat = np.zeros(self.J) if previous is None else previous.latency_m.copy()
+        for j in range(self.J):
+            if v.exists(L(j)):
+                spk[j] = v.atPoint2(L(j)) if self.d == 2 else v.atPoint3(L(j))
+            if v.exists(D(j)):
+                lat[j] = v.atDouble(D(j))
+        return State(pos, yaw, spk, bias, lat)
+
+    # ------------------------------------------------------------------ factors
+    def _linear(self, keys: list[int], coeffs: list[float], noise) -> gtsam.LinearContainerFactor:
+        for k in keys:
+            if k not in self._zero_keys:
+                self._zero.insert(k, 0.0)
+                self._zero_keys.add(k)
+        args: list = []
+        for k, a in zip(keys, coeffs):
+            args += [k, np.array([[a]])]
+        return gtsam.LinearContainerFactor(gtsam.JacobianFactor(*args, np.zeros(1), noise), self._zero)
+
+    def round_factors(self, i0: int, i1: int, initial: bool = False) -> gtsam.NonlinearFactorGraph:
+        """Arrival, latency-link, clock and motion factors of rounds [i0, i1) (links to i0-1, i0-2).
+
+        ``initial``: Huber kernel on the arrivals whatever the configuration (initial windows).
+        """
+        g = gtsam.NonlinearFactorGraph()
+        noise = self._range_noise_init if initial else self._range_noise
+        r = self.rounds
+        d3 = self.d == 3
+        for i in range(i0, i1):
+            # arrivals: one range factor each, motion within the round in body_T_sensor
+            for m in range(self.m_start[i], self.m_start[i + 1]):
+                if not self.mark[m]:
+                    continue
+                j = int(r.speaker[m])
+                off = r.sensor_offset_m[m]
+                bts = (gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(*off)) if d3
+                       else gtsam.Pose2(float(off[0]), float(off[1]), 0.0))
+                g.add(self._range_cls(X(i), L(j), self.bias_key(i, j), float(r.range_m[m]), noise, bts))
+                if self.latency_free[j]:
+                    g.add(self._linear([C(i * self.J + j), B(i), D(j)], [1.0, -1.0, -1.0], self._link_noise))
+            # emitter clock: offset + drift with a small random walk of the drift
+            if self.clock == "stable" and i >= 2:
+                n1 = float(r.k[i] - r.k[i - 1])
+                n2 = float(r.k[i - 1] - r.k[i - 2])
+                sigma = self.cfg.clock_sigma_m * np.sqrt(0.5 * (n1 + n2))
+                g.add(self._linear([B(i), B(i - 1), B(i - 2)], [1 / n1, -1 / n1 - 1 / n2, 1 / n2],
+                                   gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
+            if i >= 1:
+                g.add(self.motion_factor(i))
+        return g
+
+    def motion_factor(self, i: int):
+        """Odometry between X(i-1) and X(i), or a random walk without odometry."""
+        r = self.rounds
+        if self.has_odometry:
+            p0, p1 = r.odo_position_m[i - 1], r.odo_position_m[i]
+            dist = float(np.linalg.norm(p1 - p0))
+            st = self.odo_sigma_per_m * dist + self.cfg.odometry_floor_m
+            sy = self.odo_sigma_yaw_per_m * dist + self.cfg.odometry_floor_rad
+            a = self.pose(p0, r.odo_yaw_rad[i - 1])
+            b = self.pose(p1, r.odo_yaw_rad[i])
+            delta = a.between(b)
+            if self.d == 2:
+                return gtsam.BetweenFactorPose2(X(i - 1), X(i), delta, gtsam.noiseModel.Diagonal.Sigmas(
+                    np.array([st, st, sy])))
+            return gtsam.BetweenFactorPose3(X(i - 1), X(i), delta, gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([1e-3, 1e-3, sy, st, st, st])))
+        dt = float(r.t_s[i] - r.t_s[i - 1])
+        st = self.cfg.motion_sigma_mps * dt + self.cfg.odometry_floor_m
+        if self.d == 2:
+            return gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([st, st, 1.0])))
+        return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([1e-3, 1e-3, 1.0, st, st, st])))
+
+    def frame_factors(self, frame: Literal["map", "odometry"], st: State) -> gtsam.NonlinearFactorGraph:
+        """Priors fixing the frame, the known speakers and the latency gauge.
+
+        ``frame = "odometry"``: X(0) fixed at its value in ``st`` (known speakers
+        treated as unknown); ``"map"``: known speakers, start prior, and gauge priors
+        on X(0) for whatever they leave free.
+        """
+        g = gtsam.NonlinearFactorGraph()
+        d = self.d
+        x0 = self.pose(st.position_m[0], st.yaw_rad[0])
+        if self.start_delta is not None:
+            g.add(_between(X(0), S(0), self.start_delta, d, TIGHT_SIGMA))
+        if frame == "odometry":
+            g.add(_pose_prior(X(0), x0, d, TIGHT_SIGMA, TIGHT_SIGMA))
+        else:
+            for j, s in enumerate(self.ds.speakers):
+                if s.position is not None:
+                    g.add(_point_prior(L(j), s.position, max(s.position_sigma_m, TIGHT_SIGMA)))
+            if self.ds.start is not None:
+                start = self.ds.start
+                sigma = max(start.sigma_m, TIGHT_SIGMA)
+                if self.start_delta is None:
+                    # no odometry to carry the start (recording time 0) to the first pose: allow the motion
+                    sigma = float(np.hypot(sigma, self.cfg.motion_sigma_mps * max(self.rounds.t_s[0], 0.0)))
+                noise = gtsam.noiseModel.Isotropic.Sigma(d, sigma)
+                cls = gtsam.PoseTranslationPrior2D if d == 2 else gtsam.PoseTranslationPrior3D
+                g.add(cls(X(0) if self.start_delta is None else S(0), np.asarray(start.position, float), noise))
+            if not self.anchors():
+                cls = gtsam.PoseTranslationPrior2D if d == 2 else gtsam.PoseTranslationPrior3D
+                g.add(cls(X(0), st.position_m[0].astype(float), gtsam.noiseModel.Isotropic.Sigma(d, TIGHT_SIGMA)))
+            heading_free = not self.has_odometry or not self.rotation_anchored()
+            if d == 2 and heading_free:
+                g.add(gtsam.PoseRotationPrior2D(X(0), x0, gtsam.noiseModel.Isotropic.Sigma(1, TIGHT_SIGMA)))
+            if d == 3:  # roll and pitch are never observed; yaw only where nothing else fixes it
+                g.add(gtsam.PoseRotationPrior3D(X(0), x0, gtsam.noiseModel.Diagonal.Sigmas(
+                    np.array([TIGHT_SIGMA, TIGHT_SIGMA, TIGHT_SIGMA if heading_free else 10.0]))))
+        for j in np.nonzero(self.latency_free)[0]:
+            g.add(gtsam.PriorFactorDouble(D(j), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, self.cfg.latency_prior_m)))
+        return g
+
+    def weak_priors(self, st: State, n: int, sigma_m: float) -> gtsam.NonlinearFactorGraph:
+        """Weak priors on every variable at ``st``: the fallback for an indeterminate system."""
+        g = gtsam.NonlinearFactorGraph()
+        for j in np.nonzero(self.active)[0]:
+            g.add(_point_prior(L(j), st.speakers_m[j], sigma_m))
+        for i in range(n):
+            g.add(_pose_prior(X(i), self.pose(st.position_m[i], st.yaw_rad[i]), self.d, sigma_m, 1.0))
+            g.add(gtsam.PriorFactorDouble(B(i), float(st.bias_m[i]), gtsam.noiseModel.Isotropic.Sigma(1, 10 * sigma_m)))
+        return g
+
+    def check_solvable(self) -> None:
+        """Refuse, with the reason, inputs that no initial guess can make determinate."""
+        r = self.rounds
+        need = self.d + 1
+        if len(r) < 3:
+            raise SolverError(f"dataset '{self.ds.name}': only {len(r)} round(s) with arrivals, expected at least 3")
+        if not self.has_odometry and self.known.sum() < need:
+            raise SolverError(
+                f"dataset '{self.ds.name}': without odometry the trajectory can only be started from speakers "
+                f"with known positions, and {int(self.known.sum())} are known (expected at least {need} in "
+                f"{self.d}D); add odometry.csv or known speaker positions")
+        if not self.active.any() or self.known.sum() + (self.active & ~self.known).sum() < 2:
+            raise SolverError(f"dataset '{self.ds.name}': fewer than 2 speakers with usable arrivals")
+
+
+def _robust(cfg: GraphConfig, base):
+    if cfg.robust == "none":
+        return base
+    est = (gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k) if cfg.robust == "huber"
+           else gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k))
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def _point_prior(key: int, p: np.ndarray, sigma: float):
+    p = np.asarray(p, float)
+    noise = gtsam.noiseModel.Isotropic.Sigma(len(p), sigma)
+    return gtsam.PriorFactorPoint2(key, p, noise) if len(p) == 2 else gtsam.PriorFactorPoint3(key, p, noise)
+
+
+def _between(k1: int, k2: int, delta, d: int, sigma: float):
+    if d == 2:
+        return gtsam.BetweenFactorPose2(k1, k2, delta, gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+    return gtsam.BetweenFactorPose3(k1, k2, delta, gtsam.noiseModel.Isotropic.Sigma(6, sigma))
+
+
+def _pose_prior(key: int, pose, d: int, sigma_m: float, sigma_rad: float):
+    if d == 2:
+        return gtsam.PriorFactorPose2(key, pose, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([sigma_m, sigma_m, sigma_rad])))
+    return gtsam.PriorFactorPose3(key, pose, gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([sigma_rad] * 3 + [sigma_m] * 3)))

@@ -1,0 +1,532 @@
+"""Initialisation without ground truth: ring-intersection search, multilateration, frame alignment.
+
+The graph needs a starting point near the solution. It is found from the data:
+
+1. a first window of rounds gets a trajectory: dead-reckoned odometry (in the
+   odometry frame), or, without odometry, per-round multilateration from the
+   speakers with known positions;
+2. each unknown speaker is found by a grid search over the rings the window's
+   arrivals draw around that trajectory (the grid-map idea): at the true
+   position the residual ``z - |x - s|`` is the emission offset, which is a
+   line in the round number (``"stable"`` clock) or shared with a reference
+   speaker (``"unknown"`` clock, a nested search done as one matrix product);
+3. the window is solved as a graph in the odometry frame, then turned into
+   the map frame by the rotation about z and translation that best map its
+   known points (known speakers, start) onto their known positions -- this is
+   how the unknown initial heading is handled, in 2D and 3D;
+4. later rounds are localised block by block (damped Gauss-Newton per round,
+   predicted from the last estimate by odometry or constant velocity).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from fgslam.backend.graph import Problem, State
+from fgslam.backend.measurements import rotation
+from fgslam.backend.optimize import levenberg_marquardt
+from fgslam.errors import ConfigError, SolverError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class InitConfig:
+    """Section ``[init]``: how the starting point of the graph is found."""
+
+    window_rounds: int = 150
+    min_path_m: float = 2.0
+    grid_step_m: float = 0.1
+    search_margin_m: float = 3.0
+    max_search_rounds: int = 100
+    block_rounds: int = 20
+
+    def __post_init__(self) -> None:
+        if self.window_rounds < 10:
+            raise ConfigError(f"[init] window_rounds = {self.window_rounds}, expected at least 10")
+        for name in ("grid_step_m", "search_margin_m", "min_path_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"[init] {name} = {getattr(self, name)!r}, expected a positive number")
+        if self.max_search_rounds < 10 or self.block_rounds < 1:
+            raise ConfigError("[init] max_search_rounds must be >= 10 and block_rounds >= 1")
+
+
+# ---------------------------------------------------------------------------- pure maths
+def grid(lo: np.ndarray, hi: np.ndarray, step: float) -> np.ndarray:
+    """Cell centres of a regular grid covering the box [lo, hi], (G, d)."""
+    axes = [np.arange(a, b + step / 2, step) for a, b in zip(lo, hi)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(lo))
+
+
+def _distances(cells: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Distances between every cell and every point, (G, n), via one matrix product."""
+    sq = (cells ** 2).sum(1)[:, None] - 2.0 * cells @ p.T + (p ** 2).sum(1)[None, :]
+    return np.sqrt(np.maximum(sq, 0.0))
+
+
+def ring_search(p_m: np.ndarray, z_m: np.ndarray, basis: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                step_m: float) -> np.ndarray:
+    """Grid cells ranked by how well the rings ``|p - s| = z - basis @ c`` meet in them.
+
+    Parameters
+    ----------
+    p_m : ndarray, (n, d)
+        Microphone positions at the arrivals, m.
+    z_m : ndarray, (n,)
+        Pseudo-ranges (range plus an unknown offset), m.
+    basis : ndarray, (n, q)
+        The offset's model, e.g. ones (constant) or [1, k] (offset and drift).
+    lo, hi : ndarray, (d,)
+        Search box, m.
+
+    Returns
+    -------
+    ndarray, (G, d)
+        Cells, best first (least squares residual of the offset model).
+    """
+    q, _ = np.linalg.qr(basis)
+    cells = grid(lo, hi, step_m)
+    score = np.empty(len(cells))
+    chunk = max(1, int(4e6 // max(len(z_m), 1)))
+    for a in range(0, len(cells), chunk):
+        e = z_m[None, :] - _distances(cells[a:a + chunk], p_m)
+        score[a:a + chunk] = (e ** 2).sum(1) - ((e @ q) ** 2).sum(1)
+    return cells[np.argsort(score)]
+
+
+def refine_ring(p_m: np.ndarray, z_m: np.ndarray, basis: np.ndarray, s0: np.ndarray, huber_m: float,
+                lo: np.ndarray, hi: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.ndarray, float]:
+    """Robust Gauss-Newton on ``z = |p - s| + basis @ c`` from ``s0``, s kept in [lo, hi]: (s (d,), c (q,), cost)."""
+    s = s0.astype(float).copy()
+    c = np.linalg.lstsq(basis, z_m - np.linalg.norm(p_m - s, axis=1), rcond=None)[0]
+    for _ in range(iterations):
+        diff = s - p_m
+        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-6)
+        r = dist + basis @ c - z_m
+        w = np.sqrt(np.minimum(1.0, huber_m / np.maximum(np.abs(r), 1e-12)))
+        jac = np.hstack([diff / dist[:, None], basis]) * w[:, None]
+        step = np.linalg.lstsq(jac, -r * w, rcond=None)[0]
+        # trust region on the position (0.3 m per iteration), and the speaker stays near the search box
+        step[:len(s)] *= min(1.0, 0.3 / max(float(np.linalg.norm(step[:len(s)])), 1e-12))
+        s = np.clip(s + step[:len(s)], lo, hi)
+        c += step[len(s):]
+        if np.abs(step).max() < 1e-7:
+            break
+    r = np.linalg.norm(p_m - s, axis=1) + basis @ c - z_m
+    return s, c, float(np.sum(np.minimum(r ** 2, huber_m ** 2)))
+
+
+def localize(p_off_m: np.ndarray, m_round: np.ndarray, z_m: np.ndarray, s_m: np.ndarray, x0_m: np.ndarray,
+             b0_m: np.ndarray, sigma_x_m: np.ndarray, sigma_b_m: np.ndarray, huber_m: float,
+             sigma_m: float, iterations: int = 15) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Damped robust Gauss-Newton for every round at once: position and offset given the speakers.
+
+    Parameters
+    ----------
+    p_off_m : ndarray, (M, d)
+        Sensor offset from the pose at each arrival (frame of the result), m.
+    m_round : ndarray, (M,) int
+        Round (0..n-1) of each arrival.
+    z_m : ndarray, (M,)
+        Pseudo-range minus the speaker's latency, m.
+    s_m : ndarray, (M, d)
+        Speaker position of each arrival, m.
+    x0_m, b0_m : ndarray, (n, d), (n,)
+        Predictions (and priors) of position and offset.
+    sigma_x_m, sigma_b_m : ndarray, (n,)
+        Prior sigmas of the predictions.
+    huber_m, sigma_m : float
+        Robust scale and measurement sigma of the pseudo-ranges, m.
+
+    Returns
+    -------
+    x_m (n, d), b_m (n,), rms_m (n,) : robust RMS residual per round (inf without arrivals).
+    """
+    n, d = x0_m.shape
+    x, b = x0_m.copy(), b0_m.copy()
+    prior = np.zeros((n, d + 1, d + 1))
+    idx = np.arange(d)
+    prior[:, idx, idx] = 1.0 / sigma_x_m[:, None] ** 2
+    prior[:, d, d] = 1.0 / sigma_b_m ** 2
+    for it in range(iterations):
+        diff = x[m_round] + p_off_m - s_m
+        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-6)
+        r = dist + b[m_round] - z_m
+        # annealed Huber scale: wide while the prediction may be far off, then down to huber_m
+        scale = max(huber_m, 0.5 * 0.5 ** it)
+        w = np.minimum(1.0, scale / np.maximum(np.abs(r), 1e-12)) / sigma_m ** 2
+        jac = np.hstack([diff / dist[:, None], np.ones((len(r), 1))])
+        h = prior.copy()
+        g = np.zeros((n, d + 1))
+        g[:, :d] = -(x - x0_m) / sigma_x_m[:, None] ** 2
+        g[:, d] = -(b - b0_m) / sigma_b_m ** 2
+        np.add.at(h, m_round, w[:, None, None] * jac[:, :, None] * jac[:, None, :])
+        np.add.at(g, m_round, -(w * r)[:, None] * jac)
+        step = np.linalg.solve(h, g[..., None])[..., 0]
+        # trust region: at most 0.3 m per iteration, so a far prediction cannot jump to another basin
+        norm = np.linalg.norm(step, axis=1)
+        step *= np.minimum(1.0, 0.3 / np.maximum(norm, 1e-12))[:, None]
+        x += step[:, :d]
+        b += step[:, d]
+        if np.abs(step).max() < 1e-6 and scale == huber_m:
+            break
+    diff = x[m_round] + p_off_m - s_m
+    r = np.linalg.norm(diff, axis=1) + b[m_round] - z_m
+    cnt = np.bincount(m_round, minlength=n)
+    rms = np.sqrt(np.bincount(m_round, weights=np.minimum(r ** 2, (3 * huber_m) ** 2), minlength=n)
+                  / np.maximum(cnt, 1))
+    rms[cnt == 0] = np.inf
+    return x, b, rms
+
+
+def align_yaw(src_m: np.ndarray, dst_m: np.ndarray) -> tuple[float, np.ndarray]:
+    """Rotation about z and translation with ``dst ~= R(yaw) src + t`` (least squares), (yaw, t (d,)).
+
+    One point gives a translation only (yaw 0).
+    """
+    mu_s, mu_d = src_m.mean(0), dst_m.mean(0)
+    if len(src_m) < 2:
+        return 0.0, mu_d - mu_s
+    a, bb = src_m[:, :2] - mu_s[:2], dst_m[:, :2] - mu_d[:2]
+    yaw = float(np.arctan2((a[:, 0] * bb[:, 1] - a[:, 1] * bb[:, 0]).sum(), (a * bb).sum()))
+    rot = rotation(np.array([yaw]), src_m.shape[1])[0]
+    return yaw, mu_d - rot @ mu_s
+
+
+# ---------------------------------------------------------------------------- the initialisation
+def _window(problem: Problem, icfg: InitConfig) -> int:
+    r = problem.rounds
+    n = min(len(r), icfg.window_rounds)
+    if problem.has_odometry:
+        path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(r.odo_position_m, axis=0), axis=1))])
+        n = max(n, int(np.searchsorted(path, icfg.min_path_m)) + 1)
+    return min(n, len(r))
+
+
+def _sensor_positions(problem: Problem, st: State, m: np.ndarray) -> np.ndarray:
+    """Microphone position at arrivals ``m`` in the frame of ``st`` (pose plus rotated body offset)."""
+    r = problem.rounds
+    i = r.round_idx[m]
+    rot = rotation(st.yaw_rad[i], problem.d)
+    return st.position_m[i] + np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
+
+
+def _search_box(p: np.ndarray, margin: float, d: int) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = p.min(0) - margin, p.max(0) + margin
+    if d == 3:  # speakers live within a room height of the path
+        lo[2], hi[2] = p[:, 2].min() - min(margin, 2.0), p[:, 2].max() + min(margin, 2.0)
+    return lo, hi
+
+
+def _find_speakers(problem: Problem, st: State, n: int, icfg: InitConfig, offset_known: bool) -> None:
+    """Fill ``st.speakers_m`` (unknown, active speakers) and offsets/latencies of the first ``n`` rounds.
+
+    ``offset_known``: ``st.bias_m`` already holds per-round offsets (from multilateration).
+    """
+    r, d, J = problem.rounds, problem.d, problem.J
+    m_all = np.nonzero(problem.mark & (r.round_idx < n))[0]
+    p_all = _sensor_positions(problem, st, m_all)
+    step = icfg.grid_step_m * (2.0 if d == 3 else 1.0)
+    lo, hi = _search_box(st.position_m[:n], icfg.search_margin_m, d)
+    huber = 3 * problem.cfg.range_sigma_m + step
+    todo = [j for j in range(J) if problem.active[j] and not np.isfinite(st.speakers_m[j]).all()]
+    rng = np.random.default_rng(0)
+
+    def pick(m: np.ndarray) -> np.ndarray:
+        return m if len(m) <= icfg.max_search_rounds else np.sort(rng.choice(m, icfg.max_search_rounds, False))
+
+    if problem.clock == "unknown" and not offset_known:
+        _find_speakers_tdoa(problem, st, n, icfg, m_all, p_all, lo, hi, step, todo)
+        return
+    for j in todo:
+        sel = r.speaker[m_all] == j
+        m, p = m_all[sel], p_all[sel]
+        z = r.range_m[m] - (st.bias_m[r.round_idx[m]] if offset_known else 0.0)
+        kk = r.k[r.round_idx[m]].astype(float)
+        basis = (np.ones((len(m), 1)) if offset_known
+                 else np.column_stack([np.ones(len(m)), (kk - kk.mean()) / max(np.ptp(kk), 1.0)]))
+        sub = pick(np.arange(len(m)))
+        cells = ring_search(p[sub], z[sub], basis[sub], lo, hi, step)
+        best = None
+        for s0 in _distinct(cells[:200], 3 * step, 5):
+            s, coef, cost = refine_ring(p, z, basis, s0, huber, lo - step, hi + step)
+            if best is None or cost < best[2]:
+                best = (s, coef, cost)
+        st.speakers_m[j] = best[0]
+        log.info("init: speaker '%s' found at %s", problem.ds.speakers[j].id, np.round(best[0], 3))
+    if not offset_known:
+        _offsets_from_speakers(problem, st, n, m_all, p_all)
+
+
+def _find_speakers_tdoa(problem, st, n, icfg, m_all, p_all, lo, hi, step, todo) -> None:
+    """Unknown clock: nested search of a reference speaker and each other speaker on range differences."""
+    r = problem.rounds
+    ref = problem.ref if problem.ref in todo else todo[0]
+    coarse = max(2 * step, 0.25)
+    cells = grid(lo, hi, coarse)
+    rounds_ref = {int(r.round_idx[m]): (m, k) for k, m in enumerate(m_all) if r.speaker[m] == ref}
+    total = np.zeros(len(cells))
+    best_cell: dict[int, np.ndarray] = {}
+    for j in todo:
+        if j == ref:
+            continue
+        pairs = [(rounds_ref[int(r.round_idx[m])], (m, k)) for k, m in enumerate(m_all)
+                 if r.speaker[m] == j and int(r.round_idx[m]) in rounds_ref]
+        if len(pairs) < 10:
+            continue
+        pairs = pairs[:: max(1, len(pairs) // icfg.max_search_rounds)]
+        mr = [a[0] for a, _ in pairs]
+        kr = [a[1] for a, _ in pairs]
+        mj = [b[0] for _, b in pairs]
+        kj = [b[1] for _, b in pairs]
+        dz = r.range_m[mj] - r.range_m[mr]
+        score = _tdoa_scores(cells, p_all[kr], p_all[kj], dz)
+        total += score.min(1)
+        best_cell[j] = np.argmin(score, axis=1)
+    if not best_cell:
+        raise SolverError("initialisation (unknown clock): no pair of speakers heard together in enough rounds")
+    g = int(np.argmin(total))
+    st.speakers_m[ref] = cells[g]
+    for j, arg in best_cell.items():
+        st.speakers_m[j] = cells[arg[g]]
+    for j in todo:
+        if not np.isfinite(st.speakers_m[j]).all():
+            st.speakers_m[j] = cells[g]
+    _offsets_from_speakers(problem, st, n, m_all, p_all)
+
+
+def _tdoa_scores(cells: np.ndarray, p_ref: np.ndarray, p_j: np.ndarray, dz: np.ndarray) -> np.ndarray:
+    """(G_ref, G_j) residual sums of ``dz = |p_j - s_j| - |p_ref - s_ref| + const``."""
+    u_r = _distances(cells, p_ref)
+    u_j = _distances(cells, p_j)
+    u_r -= u_r.mean(1, keepdims=True)
+    u_j -= u_j.mean(1, keepdims=True)
+    c = dz - dz.mean()
+    a = c[None, :] + u_r  # residual c + u_r - u_j, expanded: |a|^2 - 2 a.u_j + |u_j|^2
+    return (a ** 2).sum(1)[:, None] - 2 * a @ u_j.T + (u_j ** 2).sum(1)[None, :]
+
+
+def _distinct(cells: np.ndarray, min_sep: float, n: int) -> list[np.ndarray]:
+    out: list[np.ndarray] = []
+    for c in cells:
+        if all(np.linalg.norm(c - o) > min_sep for o in out):
+            out.append(c)
+            if len(out) == n:
+                break
+    return out
+
+
+def _offsets_from_speakers(problem: Problem, st: State, n: int, m_all: np.ndarray, p_all: np.ndarray) -> None:
+    """Per-round offsets (median over speakers) and per-speaker latencies, given all speaker positions."""
+    r = problem.rounds
+    j = r.speaker[m_all]
+    e = r.range_m[m_all] - np.linalg.norm(p_all - st.speakers_m[j], axis=1)
+    ref = e[j == problem.ref] if np.any(j == problem.ref) else e
+    i_ref = r.round_idx[m_all][j == problem.ref] if np.any(j == problem.ref) else r.round_idx[m_all]
+    # latency of each speaker: its median offset against the reference speaker in shared rounds
+    bias_ref = np.full(n, np.nan)
+    bias_ref[i_ref] = ref
+    for jj in np.nonzero(problem.latency_free)[0]:
+        sel = j == jj
+        diff = e[sel] - bias_ref[r.round_idx[m_all][sel]]
+        diff = diff[np.isfinite(diff)]
+        st.latency_m[jj] = float(np.median(diff)) if len(diff) else 0.0
+    e_corr = e - st.latency_m[j]
+    bias = np.full(n, np.nan)
+    for i in range(n):
+        sel = r.round_idx[m_all] == i
+        if sel.any():
+            bias[i] = np.median(e_corr[sel])
+    good = np.isfinite(bias)
+    st.bias_m[:n] = np.interp(np.arange(n), np.nonzero(good)[0], bias[good])
+
+
+def initialize_window(problem: Problem, icfg: InitConfig) -> tuple[State, int]:
+    """State of the first window of rounds in the map frame (already solved as a graph), and its size."""
+    r, d, J = problem.rounds, problem.d, problem.J
+    n = _window(problem, icfg)
+    K = len(r)
+    st = State(np.zeros((K, d)), np.zeros(K), np.full((J, d), np.nan), np.zeros(K), np.zeros(J))
+    cfg = problem.cfg
+    if problem.has_odometry:
+        # 1. dead reckoning gives the window's trajectory in the odometry frame
+        st.position_m[:n] = r.odo_position_m[:n]
+        st.yaw_rad[:n] = r.odo_yaw_rad[:n]
+        # 2. ring search for every speaker (known ones too: the odometry frame is not the map frame)
+        _find_speakers(problem, st, n, icfg, offset_known=False)
+        # 3. the window as a graph in the odometry frame
+        graph = problem.round_factors(0, n, initial=True)
+        graph.push_back(problem.frame_factors("odometry", st))
+        res, _ = levenberg_marquardt(graph, problem.values(st, 0, n, True), cfg.max_iterations, cfg.relative_tol,
+                                     lambda: problem.weak_priors(st, n, 10.0), "initial window (odometry frame)")
+        st = _merge(problem.state(res, n, st), st, n)
+        # 4. into the map frame: rotation about z and translation from the known points
+        st = to_map_frame(problem, st, n)
+    else:
+        _multilaterate(problem, st, n, icfg)
+        _find_speakers(problem, st, n, icfg, offset_known=True)
+    for j, s in enumerate(problem.ds.speakers):
+        if s.position is not None:
+            st.speakers_m[j] = s.position
+    # 5. the window as a graph in the map frame
+    graph = problem.round_factors(0, n, initial=True)
+    graph.push_back(problem.frame_factors("map", st))
+    res, _ = levenberg_marquardt(graph, problem.values(st, 0, n, True), cfg.max_iterations, cfg.relative_tol,
+                                 lambda: problem.weak_priors(st, n, 10.0), "initial window (map frame)")
+    st = _merge(problem.state(res, n, st), st, n)
+    if not problem.has_odometry:
+        # 6. without odometry: the motion within each round from the solved track, and solve again
+        problem.velocity_offsets(st, 0, n)
+        graph = problem.round_factors(0, n, initial=True)
+        graph.push_back(problem.frame_factors("map", st))
+        res, _ = levenberg_marquardt(graph, problem.values(st, 0, n, True), cfg.max_iterations, cfg.relative_tol,
+                                     lambda: problem.weak_priors(st, n, 10.0), "initial window (map frame)")
+        st = _merge(problem.state(res, n, st), st, n)
+    return st, n
+
+
+def _merge(small: State, full: State, n: int) -> State:
+    out = full.copy()
+    out.position_m[:n], out.yaw_rad[:n], out.bias_m[:n] = small.position_m, small.yaw_rad, small.bias_m
+    out.speakers_m, out.latency_m = small.speakers_m, small.latency_m
+    return out
+
+
+def to_map_frame(problem: Problem, st: State, n: int) -> State:
+    """Move an odometry-frame state onto the known points (speakers, start); identity without any."""
+    src, dst = [], []
+    for j, s in enumerate(problem.ds.speakers):
+        if s.position is not None and problem.active[j]:
+            src.append(st.speakers_m[j])
+            dst.append(s.position)
+    if problem.ds.start is not None:
+        src.append(problem.start_position(st))
+        dst.append(problem.ds.start.position)
+    if not src:
+        log.info("init: no known speaker or start prior, the map frame is the odometry frame")
+        return st
+    yaw, t = align_yaw(np.array(src), np.array(dst))
+    if len(src) == 1:
+        log.warning("init: only one known point; the map heading is unobservable and taken from odometry")
+    rot = rotation(np.array([yaw]), problem.d)[0]
+    out = st.copy()
+    out.position_m[:n] = st.position_m[:n] @ rot.T + t
+    out.yaw_rad[:n] = st.yaw_rad[:n] + yaw
+    ok = np.isfinite(st.speakers_m).all(1)
+    out.speakers_m[ok] = st.speakers_m[ok] @ rot.T + t
+    log.info("init: odometry frame to map frame: yaw %.1f deg, translation %s", np.degrees(yaw), np.round(t, 3))
+    return out
+
+
+def _multilaterate(problem: Problem, st: State, n: int, icfg: InitConfig) -> None:
+    """Positions and offsets of the first ``n`` rounds from the known speakers alone (no odometry)."""
+    r, d = problem.rounds, problem.d
+    known = np.nonzero(problem.known)[0]
+    m = np.nonzero(problem.known[r.speaker] & (r.round_idx < n))[0]
+    spk = np.array([problem.ds.speakers[j].position if problem.ds.speakers[j].position is not None
+                    else np.zeros(d) for j in range(problem.J)])
+    z = r.range_m[m]
+    lo, hi = spk[known].min(0) - 1.0, spk[known].max(0) + 1.0
+    starts = grid(lo, hi, max(float(np.max(hi - lo)) / 4, 0.5))
+    best_x = np.zeros((n, d))
+    best_b = np.zeros(n)
+    best_rms = np.full(n, np.inf)
+    huber = 3 * problem.cfg.range_sigma_m
+    big = np.full(n, 1e3)
+    for x0 in starts:
+        xs = np.repeat(x0[None], n, 0)
+        b0 = np.zeros(n)
+        # offset of each round from the start point's ranges, then joint refinement
+        e = z - np.linalg.norm(x0 - spk[r.speaker[m]], axis=1)
+        cnt = np.bincount(r.round_idx[m], minlength=n)
+        b0 = np.bincount(r.round_idx[m], weights=e, minlength=n) / np.maximum(cnt, 1)
+        x, b, rms = localize(np.zeros((len(m), d)), r.round_idx[m], z, spk[r.speaker[m]], xs, b0, big, big,
+                             huber, problem.cfg.range_sigma_m, iterations=30)
+        better = rms < best_rms
+        best_x[better], best_b[better], best_rms[better] = x[better], b[better], rms[better]
+    cnt = np.bincount(r.round_idx[m], minlength=n)
+    ok = (best_rms < 0.1) & (cnt >= d + 1)
+    if problem.clock == "stable" and ok.sum() >= 3:
+        # a stable clock makes the offsets a line in k: fit it robustly, then locate every round again
+        # with its offset held to the line, which leaves redundancy to reject echo-corrupted rounds
+        kk = r.k[:n].astype(float)
+        w = ok.astype(float)
+        for _ in range(10):
+            coef = np.polyfit(kk[w > 0], best_b[w > 0], 1, w=np.sqrt(w[w > 0]))
+            res = np.abs(best_b - np.polyval(coef, kk))
+            scale = max(1.4826 * np.median(res[ok]), problem.cfg.range_sigma_m)
+            w = ok * np.minimum(1.0, 2 * scale / np.maximum(res, 1e-12))
+        b_line = np.polyval(coef, kk)
+        x, b, rms = localize(np.zeros((len(m), d)), r.round_idx[m], z, spk[r.speaker[m]], best_x, b_line, big,
+                             np.full(n, 3 * scale), huber, problem.cfg.range_sigma_m, iterations=30)
+        best_x, best_b = x, b
+        ok = (cnt >= d) & (rms < max(3 * huber, 3 * scale))
+    if ok.sum() < max(3, n // 4):
+        raise SolverError(f"initialisation: only {int(ok.sum())} of the first {n} rounds could be located from "
+                          f"the {len(known)} known speakers; add odometry.csv or known speaker positions")
+    idx = np.arange(n)
+    for a in range(d):
+        st.position_m[:n, a] = np.interp(idx, idx[ok], best_x[ok, a])
+    st.bias_m[:n] = np.interp(idx, idx[ok], best_b[ok])
+    log.info("init: %d of %d window rounds located from %d known speakers", int(ok.sum()), n, len(known))
+
+
+def propagate(problem: Problem, st: State, n0: int, icfg: InitConfig, n1: int | None = None) -> State:
+    """Initial values for rounds n0..n1 (default: all) from the solved first ``n0`` rounds, block by block."""
+    r, d = problem.rounds, problem.d
+    K = len(r) if n1 is None else n1
+    st = st.copy()
+    cfg = problem.cfg
+    huber = 3 * cfg.range_sigma_m
+    lat = st.latency_m
+    for i0 in range(n0, K, icfg.block_rounds):
+        i1 = min(K, i0 + icfg.block_rounds)
+        last = i0 - 1
+        idx = np.arange(i0, i1)
+        # predict positions: odometry increments from the last estimate, or constant velocity
+        if problem.has_odometry:
+            rot_o = rotation(np.array([r.odo_yaw_rad[last]]), d)[0]
+            body = (r.odo_position_m[idx] - r.odo_position_m[last]) @ rot_o
+            rot_e = rotation(np.array([st.yaw_rad[last]]), d)[0]
+            x_pred = st.position_m[last] + body @ rot_e.T
+            st.yaw_rad[idx] = st.yaw_rad[last] + r.odo_yaw_rad[idx] - r.odo_yaw_rad[last]
+            path = np.linalg.norm(body, axis=1)
+            sig_x = 0.05 + problem.odo_sigma_per_m * path + 0.5 * problem.odo_sigma_yaw_per_m * path ** 2
+        else:
+            j0 = max(0, last - 5)
+            dt_hist = r.t_s[last] - r.t_s[j0]
+            v = (st.position_m[last] - st.position_m[j0]) / dt_hist if dt_hist > 0 else np.zeros(d)
+            dt = r.t_s[idx] - r.t_s[last]
+            x_pred = st.position_m[last] + dt[:, None] * v
+            st.yaw_rad[idx] = st.yaw_rad[last]
+            sig_x = 0.1 + cfg.motion_sigma_mps * dt
+        # predict offsets: line through the recent offsets (stable clock), or free
+        if problem.clock == "stable":
+            h = np.arange(max(0, last - 30), last + 1)
+            kk = r.k[h].astype(float)
+            coef = np.polyfit(kk, st.bias_m[h], 1) if len(h) >= 2 else np.array([0.0, st.bias_m[last]])
+            b_pred = np.polyval(coef, r.k[idx].astype(float))
+            sig_b = 0.03 + 0.001 * (r.k[idx] - r.k[last])  # loose: the arrivals fix b, the line only guides
+        else:
+            b_pred = np.full(len(idx), st.bias_m[last])
+            sig_b = np.full(len(idx), 1e3)
+        m = np.nonzero(problem.mark & (r.round_idx >= i0) & (r.round_idx < i1))[0]
+        mi = r.round_idx[m] - i0
+        rot = rotation(st.yaw_rad[r.round_idx[m]], d)
+        off = np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
+        sig_b = np.asarray(sig_b, float)
+        x, b, _ = localize(off, mi, r.range_m[m] - lat[r.speaker[m]], st.speakers_m[r.speaker[m]], x_pred,
+                           b_pred, sig_x, sig_b, huber, cfg.range_sigma_m)
+        if problem.has_odometry:
+            # heading: the rotation that maps this block's odometry path onto the localised one (the
+            # odometry heading drifts, and ranges to point speakers do not observe yaw directly)
+            src = np.vstack([r.odo_position_m[last], r.odo_position_m[idx]])
+            dst = np.vstack([st.position_m[last], x])
+            if np.linalg.norm(np.diff(src[:, :2], axis=0), axis=1).sum() > 0.3:
+                theta, _ = align_yaw(src, dst)
+                st.yaw_rad[idx] = r.odo_yaw_rad[idx] + theta
+        st.position_m[idx], st.bias_m[idx] = x, b
+    return st

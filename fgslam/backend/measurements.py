@@ -1,0 +1,127 @@
+"""From a dataset to the backend's measurements: per-round pseudo-ranges, pose times, odometry.
+
+Pure numpy, no GTSAM. The round model is
+``c * (t_kj - nominal_k) = |x(t_kj) - s_j| + b_k + d_j``
+with ``nominal_k = first_s + k * period_s``; ``range_m`` below is the left side
+(known latencies already removed). One pose per round, at the round's mean
+arrival time; the microphone's motion between that time and each arrival is
+taken from odometry (in the body frame, where the odometry frame's unknown
+rotation does not matter).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fgslam.errors import SolverError
+from fgslam.tools.dataset import Dataset
+
+
+@dataclass
+class Rounds:
+    """Measurements of the rounds that have at least one arrival.
+
+    Attributes
+    ----------
+    k : ndarray, (K,) int
+        Emission round numbers.
+    t_s : ndarray, (K,)
+        Pose time of each round (mean arrival time), recording clock, s.
+    round_idx, speaker : ndarray, (M,) int
+        Per arrival: index into the K rounds, index into ``ds.speakers``.
+    range_m : ndarray, (M,)
+        Pseudo-range ``c * (t - nominal_k - known latency)``, m.
+    dt_s : ndarray, (M,)
+        Arrival time minus pose time, s.
+    odo_position_m : ndarray, (K, d) or None
+        Odometry position at each pose time (odometry frame), m.
+    odo_yaw_rad : ndarray, (K,) or None
+        Odometry heading at each pose time, rad (0 where odometry has no yaw).
+    sensor_offset_m : ndarray, (M, d)
+        Microphone displacement from the pose time to the arrival time, in the
+        body frame of the pose (zero without odometry), m.
+    n_speakers : int
+    dimension : int
+    """
+
+    k: np.ndarray
+    t_s: np.ndarray
+    round_idx: np.ndarray
+    speaker: np.ndarray
+    range_m: np.ndarray
+    dt_s: np.ndarray
+    odo_position_m: np.ndarray | None
+    odo_yaw_rad: np.ndarray | None
+    sensor_offset_m: np.ndarray
+    n_speakers: int
+    dimension: int
+
+    def __len__(self) -> int:
+        return len(self.k)
+
+
+def rotation(yaw_rad: np.ndarray, dimension: int) -> np.ndarray:
+    """Rotation matrices about z, (N, d, d)."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    r = np.zeros((len(yaw_rad), dimension, dimension))
+    r[:, 0, 0], r[:, 0, 1], r[:, 1, 0], r[:, 1, 1] = c, -s, s, c
+    if dimension == 3:
+        r[:, 2, 2] = 1.0
+    return r
+
+
+def interpolate_odometry(ds: Dataset, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Odometry position (N, d) and unwrapped yaw (N,) at times ``t_s`` (linear, clamped at the ends)."""
+    odo = ds.odometry
+    assert odo is not None
+    pos = np.column_stack([np.interp(t_s, odo.t_s, odo.position_m[:, i]) for i in range(ds.dimension)])
+    yaw = np.zeros(len(t_s)) if odo.yaw_rad is None else np.interp(t_s, odo.t_s, np.unwrap(odo.yaw_rad))
+    return pos, yaw
+
+
+def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:
+    """The backend measurements of ``ds`` (its ``arrivals`` must be present).
+
+    Raises
+    ------
+    SolverError
+        When there are no arrivals or no emission schedule.
+    """
+    arr = ds.arrivals
+    if arr is None or len(arr) == 0:
+        raise SolverError(f"dataset '{ds.name}': no arrivals, nothing to estimate")
+    if ds.emission is None:
+        raise SolverError(f"dataset '{ds.name}': no [emission] table, the round model needs period_s")
+    c = ds.speed_of_sound_mps
+    period, first = ds.emission.period_s, ds.emission.first_s or 0.0
+    k, round_idx = np.unique(arr.round, return_inverse=True)
+    counts = np.bincount(round_idx, minlength=len(k))
+    t_pose = np.bincount(round_idx, weights=arr.t_s, minlength=len(k)) / counts
+    latency = np.array([s.latency_s or 0.0 for s in ds.speakers])
+    nominal = first + period * arr.round
+    range_m = c * (arr.t_s - nominal - latency[arr.speaker])
+    dt = arr.t_s - t_pose[round_idx]
+    d = ds.dimension
+    offset = np.zeros((len(arr), d))
+    odo_pos = odo_yaw = None
+    if use_odometry and ds.odometry is not None and len(ds.odometry) >= 2:
+        odo_pos, odo_yaw = interpolate_odometry(ds, t_pose)
+        p_arr, _ = interpolate_odometry(ds, arr.t_s)
+        rot = rotation(odo_yaw[round_idx], d)
+        offset = np.einsum("nji,nj->ni", rot, p_arr - odo_pos[round_idx])
+    return Rounds(k=k, t_s=t_pose, round_idx=round_idx, speaker=arr.speaker.astype(np.int64), range_m=range_m,
+                  dt_s=dt, odo_position_m=odo_pos, odo_yaw_rad=odo_yaw, sensor_offset_m=offset,
+                  n_speakers=len(ds.speakers), dimension=d)
+
+
+def subset(rounds: Rounds, n: int) -> Rounds:
+    """The first ``n`` rounds of ``rounds``."""
+    m = rounds.round_idx < n
+    return Rounds(k=rounds.k[:n], t_s=rounds.t_s[:n], round_idx=rounds.round_idx[m], speaker=rounds.speaker[m],
+                  range_m=rounds.range_m[m], dt_s=rounds.dt_s[m],
+                  odo_position_m=None if rounds.odo_position_m is None else rounds.odo_position_m[:n],
+                  odo_yaw_rad=None if rounds.odo_yaw_rad is None else rounds.odo_yaw_rad[:n],
+                  sensor_offset_m=rounds.sensor_offset_m[m], n_speakers=rounds.n_speakers,
+                  dimension=rounds.dimension)

@@ -1,0 +1,217 @@
+"""Round-model factor-graph backend (batch LM and iSAM2) on synthetic arrivals with known truth.
+
+Tolerances (physical units):
+- factor Jacobians match central differences to 1e-6 (relative to the entry size, unitless);
+- noise-free arrivals, exact odometry: speakers and trajectory recovered to < 1 mm (2D and 3D), iSAM2 too;
+- latency: per-speaker latency (vs the reference speaker) to < 15 us and clock drift to < 0.5 ppm
+  with 2 us timing noise;
+- unknown (per-round independent) clock: speakers to < 2 cm with 10 us timing noise;
+- 5 % late echo outliers: speakers to < 2 cm (robust kernel).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import gtsam
+import numpy as np
+import pytest
+
+from fgslam.backend.graph import GraphConfig, Problem
+from fgslam.backend.graph import State
+from fgslam.backend.init import align_yaw, ring_search
+from fgslam.backend.measurements import build_rounds
+from fgslam.backend.solve import Isam2Config, solve_batch, solve_isam2
+from fgslam.backend.synthetic import SyntheticConfig, make_dataset
+from fgslam.cli.main import main
+from fgslam.config import section_from_dict
+from fgslam.errors import ConfigError, SolverError
+from fgslam.runner import load_run_config
+from fgslam.tools.dataset import save_dataset
+from fgslam.tools.results import compute_metrics
+
+EXACT_M = 1e-3
+LATENCY_TOL_S = 15e-6
+DRIFT_TOL_PPM = 0.5
+ROBUST_TOL_M = 0.02
+
+NOISE_FREE = dict(arrival_sigma_s=0.0, odo_scale_error=0.0, odo_heading_rw_rad_per_sqrt_m=0.0,
+                  odo_heading_bias_rad_per_m=0.0, start_prior_sigma_m=1e-4, duration_s=25.0,
+                  truth_rate_hz=1000.0, odometry_rate_hz=500.0)  # linear interpolation exact to ~1 um
+QUIET = {"isam2": Isam2Config(progress=False)}
+
+
+def _errors(ds, est) -> tuple[float, float]:
+    """Max speaker error and trajectory RMSE, m."""
+    m = compute_metrics(ds, est)
+    return max(m["speakers"].values()), m["trajectory"]["rmse_m"]
+
+
+# --------------------------------------------------------------------------- factors
+def test_factor_jacobians_match_numerical_derivatives():
+    ds, _ = make_dataset(SyntheticConfig(seed=3, duration_s=3.0, latency_ms=0.5))
+    cfg = GraphConfig(robust="none", estimate_latency=True)
+    problem = Problem(ds, build_rounds(ds), cfg)
+    rng = np.random.default_rng(1)
+    K = len(problem.rounds)
+    st = State(rng.uniform(1, 5, (K, 2)), rng.uniform(-3, 3, K), rng.uniform(0, 6, (4, 2)),
+               rng.uniform(-1, 1, K), rng.uniform(-0.1, 0.1, 4))
+    graph = problem.round_factors(0, K)
+    values = problem.values(st, 0, K, True)
+    kinds = set()
+    eps = 1e-6
+
+    def dim(key: int) -> int:
+        return {ord("x"): 3, ord("l"): 2}.get(gtsam.Symbol(key).chr(), 1)
+
+    for f_idx in range(graph.size()):
+        f = graph.at(f_idx)
+        kinds.add(type(f).__name__)
+        a, _ = gtsam.JacobianFactor(f.linearize(values)).jacobian()
+        col = 0
+        for key in f.keys():
+            for k in range(dim(key)):
+                num = []
+                for sign in (1, -1):
+                    delta = gtsam.VectorValues()
+                    for other in f.keys():
+                        vec = np.zeros(dim(other))
+                        if other == key:
+                            vec[k] = sign * eps
+                        delta.insert(other, vec)
+                    # whitened error = -b of the linearisation
+                    num.append(-gtsam.JacobianFactor(f.linearize(values.retract(delta))).jacobian()[1])
+                numerical = (num[0] - num[1]) / (2 * eps)
+                np.testing.assert_allclose(a[:, col + k], numerical, rtol=1e-5, atol=1e-6 * max(1, np.abs(a).max()))
+            col += dim(key)
+    assert {"RangeFactorWithTransformBias2D", "LinearContainerFactor", "BetweenFactorPose2"} <= kinds
+
+
+# --------------------------------------------------------------------------- exact recovery
+@pytest.mark.parametrize("dimension", [2, 3])
+def test_noise_free_arrivals_recovered_exactly(dimension):
+    n = 4 if dimension == 2 else 6
+    ds, _ = make_dataset(SyntheticConfig(seed=1, dimension=dimension, n_speakers=n, known_speakers=2, **NOISE_FREE))
+    est = solve_batch(ds, {"graph": GraphConfig(range_sigma_m=1e-3)})
+    spk, traj = _errors(ds, est)
+    assert spk < EXACT_M and traj < EXACT_M
+    assert abs(est.info["clock_drift_ppm"] - 20.0) < 0.01
+    if dimension == 2:
+        est_i = solve_isam2(ds, {"graph": GraphConfig(range_sigma_m=1e-3), **QUIET})
+        spk_i, traj_i = _errors(ds, est_i)
+        assert spk_i < EXACT_M and traj_i < EXACT_M
+        assert est_i.info["update_ms"]["n"] > 0
+
+
+def test_exact_recovery_with_one_known_speaker_and_rotated_odometry_frame():
+    """The odometry frame is rotated ~ arbitrarily against the map: the heading comes from speaker + start."""
+    ds, _ = make_dataset(SyntheticConfig(seed=5, known_speakers=1, **NOISE_FREE))
+    est = solve_batch(ds, {"graph": GraphConfig(range_sigma_m=1e-3)})
+    spk, traj = _errors(ds, est)
+    assert spk < 3 * EXACT_M and traj < 3 * EXACT_M
+
+
+# --------------------------------------------------------------------------- latency, drift, clock
+def test_latency_and_drift_recovered():
+    ds, hidden = make_dataset(SyntheticConfig(seed=2, known_speakers=2, latency_ms=0.5, arrival_sigma_s=2e-6,
+                                              clock_drift_ppm=35.0, duration_s=40.0))
+    est = solve_batch(ds, {"graph": GraphConfig(estimate_latency=True, range_sigma_m=1e-3)})
+    true = hidden["latency_s"] - hidden["latency_s"][0]  # reference speaker S0 (first known)
+    for j, sid in enumerate(ds.speaker_ids[1:], start=1):
+        assert abs(est.info["latency_s"][sid] - true[j]) < LATENCY_TOL_S
+    assert abs(est.info["clock_drift_ppm"] - 35.0) < DRIFT_TOL_PPM
+    assert max(compute_metrics(ds, est)["speakers"].values()) < 0.005
+
+
+def test_unknown_clock_independent_offsets():
+    ds, _ = make_dataset(SyntheticConfig(seed=4, clock="unknown", known_speakers=2))
+    est = solve_batch(ds, {})
+    assert est.info["clock"] == "unknown"
+    assert _errors(ds, est)[0] < ROBUST_TOL_M
+
+
+def test_echo_outliers_and_dropouts():
+    ds, _ = make_dataset(SyntheticConfig(seed=6, outlier_rate=0.05, drop_rate=0.1, start_prior_sigma_m=0.005))
+    for solver in (solve_batch, solve_isam2):
+        est = solver(ds, QUIET)
+        spk, traj = _errors(ds, est)
+        assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M
+        assert est.info["outlier_fraction"] > 0.03
+
+
+def test_without_odometry_from_known_speakers():
+    ds, _ = make_dataset(SyntheticConfig(seed=7, odometry=False, known_speakers=3, n_speakers=4, duration_s=20.0))
+    est = solve_batch(ds, {})
+    spk, traj = _errors(ds, est)
+    assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M
+
+
+# --------------------------------------------------------------------------- robustness
+def test_unsolvable_input_says_why():
+    ds, _ = make_dataset(SyntheticConfig(seed=8, odometry=False, known_speakers=1, duration_s=5.0))
+    with pytest.raises(SolverError, match="without odometry"):
+        solve_batch(ds, {})
+
+
+def test_indeterminate_speaker_is_reported_not_crashing(caplog):
+    ds, _ = make_dataset(SyntheticConfig(seed=9, duration_s=15.0))
+    a = ds.arrivals
+    keep = (a.speaker != 3) | (a.round < 1)  # S3 heard once: its position is not fixed
+    a.round, a.speaker, a.t_s = a.round[keep], a.speaker[keep], a.t_s[keep]
+    cfg = {"graph": GraphConfig(min_speaker_arrivals=1), **QUIET}
+    with caplog.at_level(logging.WARNING):
+        for solver in (solve_batch, solve_isam2):
+            est = solver(ds, cfg)
+            assert "S3" not in est.speakers and "S3" in est.info["unmapped_speakers"]
+            assert set(est.speakers) == {"S0", "S1", "S2"}
+    assert "not determined" in caplog.text
+
+
+def test_bad_config_gets_a_clear_error():
+    with pytest.raises(ConfigError, match="range_sigma_m"):
+        section_from_dict(GraphConfig, {"range_sigma_m": -1.0}, "[graph]")
+    with pytest.raises(ConfigError, match="robust"):
+        load_run_config({"graph": {"robust": "tukey"}})
+    with pytest.raises(ConfigError, match="unknown key 'window'"):
+        load_run_config({"init": {"window": 10}})
+
+
+# --------------------------------------------------------------------------- pieces
+def test_ring_search_finds_speaker_with_offset_and_drift():
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 2 * np.pi, 80)
+    p = np.column_stack([3 + np.cos(t), 2 + 0.7 * np.sin(2 * t)])
+    s = np.array([0.4, 4.1])
+    k = np.arange(80.0)
+    z = np.linalg.norm(p - s, axis=1) + 12.3 + 0.004 * k + rng.normal(0, 0.002, 80)
+    basis = np.column_stack([np.ones(80), k / 80])
+    best = ring_search(p, z, basis, np.array([-2.0, -2.0]), np.array([7.0, 7.0]), 0.1)[0]
+    assert np.linalg.norm(best - s) < 0.15
+
+
+def test_align_yaw_recovers_rotation_and_translation():
+    src = np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 0.5], [-1.0, 3.0, 1.0]])
+    yaw = 2.5
+    rot = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    dst = src @ rot.T + np.array([4.0, -1.0, 0.2])
+    y, t = align_yaw(src, dst)
+    assert abs(y - yaw) < 1e-9 and np.allclose(t, [4.0, -1.0, 0.2])
+
+
+# --------------------------------------------------------------------------- command
+def test_fgslam_run_writes_results(tmp_path, capsys):
+    ds, _ = make_dataset(SyntheticConfig(seed=10, duration_s=15.0))
+    save_dataset(ds, tmp_path / "ds")
+    out = tmp_path / "out"
+    assert main(["-q", "run", str(tmp_path / "ds"), "--backend", "isam2", "--out", str(out), "--no-progress",
+                 "--set", "graph.range_sigma_m=0.004"]) == 0
+    text = capsys.readouterr().out
+    assert "trajectory RMSE" in text and "iSAM2 update" in text
+    for name in ("trajectory.tum", "speakers.csv", "metrics.json", "config.toml"):
+        assert (out / name).is_file()
+    assert "range_sigma_m = 0.004" in (out / "config.toml").read_text()
+    assert "sigma_x_m" in (out / "speakers.csv").read_text().splitlines()[0]
+    # a bad override: one line, exit 2
+    assert main(["-q", "run", str(tmp_path / "ds"), "--out", str(out), "--set", "graph.range_sigma_m=-2"]) == 2
+    err = capsys.readouterr().err
+    assert "range_sigma_m" in err and len(err.strip().splitlines()) == 1
