@@ -109,7 +109,7 @@ def solve_batch(ds: Dataset, config: dict[str, Any]) -> Estimate:
     marg = _marginals(problem, graph, result, K)
     info.update({"backend": "batch", "init_s": t_init, "build_s": t_build, "solve_s": t_solve,
                  "window_rounds": n})
-    return _estimate(problem, final, marg, info)
+    return estimate_from_state(problem, final, marg, info)
 
 
 def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
@@ -131,7 +131,7 @@ def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
         n = m
     t_init = time.perf_counter() - t0
     params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(_thresholds(problem.d, acfg))
+    params.setRelinearizeThreshold(relinearize_thresholds(problem.d, acfg))
     params.relinearizeSkip = acfg.relinearize_skip
     # bootstrap: the first rounds as one batch problem
     graph_all = problem.round_factors(0, n)
@@ -140,7 +140,7 @@ def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
     if n > 0:  # the window again with the configured kernel (the initial windows use Huber)
         values, _ = levenberg_marquardt(graph_all, values, gcfg.max_iterations, gcfg.relative_tol,
                                         lambda: problem.weak_priors(st, n, 10.0), "iSAM2 bootstrap")
-    isam = _start_isam2(params, graph_all, values, lambda: problem.weak_priors(st, n, 10.0))
+    isam = start_isam2(params, graph_all, values, lambda: problem.weak_priors(st, n, 10.0))
     update_ms: list[float] = []
     predict_ms: list[float] = []
     rebootstraps = 0
@@ -171,13 +171,13 @@ def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
             cur, _ = levenberg_marquardt(graph_all, cur, gcfg.max_iterations, gcfg.relative_tol,
                                          lambda: problem.weak_priors(problem.state(cur, i + 1, st), i + 1, 10.0),
                                          "iSAM2 re-bootstrap")
-            isam = _start_isam2(params, graph_all, cur,
+            isam = start_isam2(params, graph_all, cur,
                                 lambda: problem.weak_priors(problem.state(cur, i + 1, st), i + 1, 10.0))
         else:
             graph_all.push_back(g)
         update_ms.append(1e3 * (time.perf_counter() - tu))
         # keep the latest pose and offset for the next prediction
-        _read_round(problem, isam, st, i)
+        read_round(problem, isam, st, i)
     # final iterations relinearise everything once more: the incremental thresholds leave weakly
     # observed directions (the frame's rotation about a single known speaker) slightly behind
     for _ in range(acfg.final_iterations):
@@ -202,15 +202,17 @@ def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
                           "max": float(u.max()), "n": len(update_ms),
                           # cost growth: median per-update time of each block of 1000 updates
                           "median_per_1000": [float(np.median(u[a:a + 1000])) for a in range(0, len(u), 1000)]},
+            # every update, in s, for the report's update-time plot
+            "update_times_s": [round(x * 1e-3, 7) for x in update_ms],
             "predict_ms_median": float(np.median(predict_ms)) if predict_ms else 0.0,
             "error_final": graph_all.error(result)}
     if gcfg.pose_covariance:
         info["pose_sigma_m"] = [np.sqrt(np.diag(isam.marginalCovariance(X(i))))[-problem.d:].tolist()
                                 for i in range(K)]
-    return _estimate(problem, final, marg, info)
+    return estimate_from_state(problem, final, marg, info)
 
 
-def _thresholds(d: int, acfg: Isam2Config) -> gtsam.ISAM2ThresholdMap:
+def relinearize_thresholds(d: int, acfg: Isam2Config) -> gtsam.ISAM2ThresholdMap:
     """Relinearisation thresholds per variable type.
 
     Speakers and latencies sit in every separator of the Bayes tree (every round
@@ -230,7 +232,7 @@ def _thresholds(d: int, acfg: Isam2Config) -> gtsam.ISAM2ThresholdMap:
     return th
 
 
-def _start_isam2(params: gtsam.ISAM2Params, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+def start_isam2(params: gtsam.ISAM2Params, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                  fallback) -> gtsam.ISAM2:
     """A new iSAM2 holding ``graph``; weak priors (added to ``graph``) when it is indeterminate."""
     isam = gtsam.ISAM2(params)
@@ -248,7 +250,7 @@ def _start_isam2(params: gtsam.ISAM2Params, graph: gtsam.NonlinearFactorGraph, v
     return isam
 
 
-def _read_round(problem: Problem, isam: gtsam.ISAM2, st: State, i: int) -> None:
+def read_round(problem: Problem, isam: gtsam.ISAM2, st: State, i: int) -> None:
     if problem.d == 2:
         p = isam.calculateEstimatePose2(X(i))
         st.position_m[i] = (p.x(), p.y())
@@ -294,7 +296,7 @@ def residuals(problem: Problem, st: State) -> np.ndarray:
     return np.linalg.norm(p - st.speakers_m[j], axis=1) + st.bias_m[i] + st.latency_m[j] - r.range_m[m]
 
 
-def _estimate(problem: Problem, st: State, marg: dict, info: dict) -> Estimate:
+def estimate_from_state(problem: Problem, st: State, marg: dict, info: dict) -> Estimate:
     ds, r = problem.ds, problem.rounds
     c = ds.speed_of_sound_mps
     res = residuals(problem, st)

@@ -39,7 +39,8 @@ from fgslam.backend.graph import GraphConfig, Problem, State
 from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.measurements import Rounds, build_rounds
 from fgslam.backend.optimize import levenberg_marquardt
-from fgslam.backend.solve import Isam2Config, _estimate, _read_round, _start_isam2, _thresholds
+from fgslam.backend.solve import (Isam2Config, estimate_from_state, read_round, relinearize_thresholds,
+                                  start_isam2)
 from fgslam.errors import ConfigError, SolverError
 from fgslam.estimate import Estimate
 from fgslam.online.source import OdometryStream
@@ -316,13 +317,13 @@ class OnlineSession:
             self.graph_all.push_back(g)
         self.update_ms.append(1e3 * (time.perf_counter() - tu))
         # keep the latest pose and offset for the next prediction
-        _read_round(problem, self.isam, st, i)
+        read_round(problem, self.isam, st, i)
         self.st = st
 
     # ------------------------------------------------------------------ the solver: iSAM2 or fixed-lag iSAM2
     def _start_solver(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         if not self._thresholds_set:
-            self._params.setRelinearizeThreshold(_thresholds(self.problem.d, self.acfg))
+            self._params.setRelinearizeThreshold(relinearize_thresholds(self.problem.d, self.acfg))
             self._thresholds_set = True
         if self.lag_s > 0:
             self.isam = gtsam.IncrementalFixedLagSmoother(self.lag_s, self._params)
@@ -334,7 +335,7 @@ class OnlineSession:
             self._frozen = int(np.searchsorted(t, t[-1] - self.lag_s, side="left"))
         else:
             st, n = self.st, len(self.problem.rounds)
-            self.isam = _start_isam2(self._params, graph, values, lambda: self.problem.weak_priors(st, n, 10.0))
+            self.isam = start_isam2(self._params, graph, values, lambda: self.problem.weak_priors(st, n, 10.0))
 
     def _timestamps(self, values: gtsam.Values, i: int | None) -> dict[int, float]:
         """Smoother time of each new key (its round's pose time); speakers and latencies always the newest."""
@@ -361,7 +362,7 @@ class OnlineSession:
         first_kept = int(np.searchsorted(t, t[i] - self.lag_s, side="left"))
         upto = min(first_kept + 1, i) if first_kept > self._frozen else self._frozen
         for m in range(self._frozen, upto):
-            _read_round(self.problem, self.isam, st, m)
+            read_round(self.problem, self.isam, st, m)
         self._frozen = max(self._frozen, upto)
         self.isam.update(g, v, self._timestamps(v, i))
 
@@ -451,4 +452,4 @@ class OnlineSession:
         if self.gcfg.pose_covariance and self.lag_s <= 0:
             info["pose_sigma_m"] = [np.sqrt(np.diag(isam.marginalCovariance(X(i))))[-problem.d:].tolist()
                                     for i in range(K)]
-        return _estimate(problem, final, marg, info)
+        return estimate_from_state(problem, final, marg, info)
