@@ -136,7 +136,7 @@ def run_sweep(spec: SweepSpec, scheduler: str | None = None, n_workers: int = 2,
     cluster = None
     if scheduler is None:
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                               host="127.0.0.1", dashboard_address=None)
+                               host="127.0.0.1", dashboard_address=None, silence_logs=logging.WARNING)
         client = Client(cluster)
     else:
         client = Client(scheduler)

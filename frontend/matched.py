@@ -31,6 +31,9 @@ strongest later neighbours are fitted jointly to the complex correlation with
 the exact complex template, removing the bias a nearby reflection's main lobe
 or side lobes put on the first path; :meth:`MatchedFilterBank.cancel_cross_talk`
 removes the neighbouring speakers' fitted paths through the exact cross-templates.
+:meth:`MatchedFilterBank.fit_paths_many` and :meth:`MatchedFilterBank.cancel_cross_talk_many`
+do the same for all speakers of a round in one numpy pass: these problems are small
+(a few paths, ~100 lags), so numpy's per-call cost, not the arithmetic, dominates.
 """
 
 from __future__ import annotations
@@ -40,6 +43,11 @@ import scipy.fft
 
 #: level below the chirp spectrum's maximum that bounds its band (in-band pre-filter), dB
 BAND_LEVEL_DB = -20.0
+
+#: points per decimated sample of the fine template grid (the bias table's step is 1 / 100 sample)
+_FINE = 100
+_STEP1 = np.arange(-1, 2)  # a peak and its two neighbours
+_STEP3 = np.arange(-3, 4)  # the points around a path where its delay is re-estimated
 
 
 class MatchedFilterBank:
@@ -103,15 +111,22 @@ class MatchedFilterBank:
         pad = self._h == 0
         self._src[pad] = 0
         self._dst[pad] = n_spk * self.n_dec
-        self._tables = [self._bias_table(j) for j in range(n_spk)]
-        self.peak = np.array([self.template(j, np.zeros(1))[0] for j in range(n_spk)])
+        # noise-free envelope of each speaker's own chirp on a fine lag grid (one FFT each, not a DFT per lag)
+        fine = [self._template_fine(j) for j in range(n_spk)]
+        self._tables = [self._bias_table(f) for f in fine]
+        self.peak = np.array([f[0] for f in fine])
+        # all speakers' bias tables end to end, speaker s's vertices shifted by s * _table_shift (> their span)
+        self._table_ends = np.array([[v[0], v[-1]] for v, _ in self._tables])
+        self._table_shift = float(2 * np.abs(self._table_ends).max() + 1)
+        self._table_all = (np.concatenate([v + s * self._table_shift for s, (v, _) in enumerate(self._tables)]),
+                           np.concatenate([t for _, t in self._tables]))
         self.n_chirp_dec = -(-self.n_chirp // d)
         self.sidelobe = self._sidelobe_envelope()
         self.cross_talk = self._cross_talk(chirps)
         self._complex_tables(spectra)
         # half width of the main lobe (to the first minimum of the widest template), decimated samples
-        lags = np.arange(0, self.n_chirp_dec + 1)
-        self.main_lobe_dec = int(max(np.argmax(np.diff(self.template(j, lags)) > 0) for j in range(n_spk)))
+        lags = np.arange(0, self.n_chirp_dec + 1) * _FINE
+        self.main_lobe_dec = int(max(np.argmax(np.diff(f[lags]) > 0) for f in fine))
 
     @property
     def n_speakers(self) -> int:
@@ -171,6 +186,12 @@ class MatchedFilterBank:
                     self._ctab[j] = t
                 else:
                     self._xtab[(i, j)] = t
+        self._dtab = np.diff(self._ctab, axis=1, append=0.0)  # slopes for the linear interpolation
+        # the cross-templates into each filter j stacked by source speaker (zero rows: nothing to cancel)
+        self._xstack = np.zeros((self.n_speakers, self.n_speakers, self._ctab.shape[1]), dtype=np.complex128)
+        for (i, j), t in self._xtab.items():
+            self._xstack[j, i] = t
+        self._xdiff = np.diff(self._xstack, axis=2, append=0.0)
 
     def template(self, j: int, lag_dec: np.ndarray) -> np.ndarray:
         """Noise-free envelope magnitude of speaker ``j``'s own chirp at (fractional) decimated lags."""
@@ -180,9 +201,22 @@ class MatchedFilterBank:
         phase = np.exp(2j * np.pi * np.outer(np.asarray(lag_dec, float) * self.decim, k - k[0]) / self.nfft)
         return np.abs(phase @ w) / self.nfft
 
-    def _bias_table(self, j: int, n: int = 101) -> tuple[np.ndarray, np.ndarray]:
+    def _template_fine(self, j: int) -> np.ndarray:
+        """:meth:`template` at the decimated lags ``n / _FINE`` for every ``n`` (circular, negative lags at the end).
+
+        One zero-padded inverse FFT of the filter's response to its own chirp.
+        """
+        used = self._h[j] != 0
+        k = self._src[j][used]
+        n = self.nfft * _FINE // self.decim
+        spec = np.zeros(n, dtype=np.complex128)
+        spec[k - k[0]] = self._own[j][used] * self._h[j][used] * self.decim
+        return np.abs(scipy.fft.ifft(spec, workers=1)) * (n / self.nfft)
+
+    def _bias_table(self, fine: np.ndarray, n: int = 101) -> tuple[np.ndarray, np.ndarray]:
+        """Parabola vertex -> true offset, from the fine template (:meth:`_template_fine`)."""
         true = np.linspace(-0.5, 0.5, n)
-        a, b, c = (self.template(j, i - true) for i in (-1, 0, 1))
+        a, b, c = (fine[np.rint((i - true) * _FINE).astype(np.int64) % len(fine)] for i in (-1, 0, 1))
         vertex = 0.5 * (a - c) / (a - 2 * b + c)
         return vertex, true
 
@@ -233,37 +267,103 @@ class MatchedFilterBank:
             Delays, decimated samples (fractional indices into ``z``).
         amp : ndarray, (P,) complex
         """
-        power = z.real ** 2 + z.imag ** 2
-        peaks = np.asarray(peaks, dtype=np.int64)
-        single = float(peaks[0] + self.refine(j, power, int(peaks[0])))
-        tau = self.refine_many(j, power, peaks) + peaks if start is None else np.array(start, dtype=float)
-        tab = self._ctab[j]
-        amp = np.array([z[peaks[0]] / tab[self._tab_half * self._tab_step]])
-        n_paths = len(tau)
-        if n_paths > 1:
-            lobe = self.main_lobe_dec
-            step = np.arange(-3, 4)
-            for _ in range(iterations):
-                centre = np.rint(tau).astype(np.int64)
-                idx = np.arange(max(0, centre.min() - lobe), min(len(z), centre.max() + lobe + 2))
-                local = np.clip(centre[:, None] + step[None, :], 0, len(z) - 1)  # (P, 7)
-                points = np.concatenate([idx, local.ravel()])
-                basis = self._interp(tab, points[:, None] - tau[None, :])  # (N + 7P, P)
-                fit_basis = basis[:len(idx)]
-                gram = fit_basis.conj().T @ fit_basis
-                gram[np.diag_indices(n_paths)] += 1e-12 * np.trace(gram).real
-                amp = np.linalg.solve(gram, fit_basis.conj().T @ z[idx])
-                # residual at each path's 7 local points with the other paths removed
-                loc = basis[len(idx):].reshape(n_paths, len(step), n_paths)
-                others = loc @ amp - loc[np.arange(n_paths), :, np.arange(n_paths)] * amp[:, None]
-                r = z[local] - others
-                rp = r.real ** 2 + r.imag ** 2
-                best = np.argmax(rp[:, 1:-1], axis=1) + 1
-                tau = local[np.arange(n_paths), best] + self._refine_rows(j, rp, best)
-        if leading_edge and n_paths >= 1:
-            tau[0] = self._leading_edge(j, z, tau, amp)
-        if abs(tau[0] - single) > self.main_lobe_dec / 2:
-            tau[0] = single
+        return self.fit_paths_many([j], z[None, :], [peaks], iterations, None if start is None else [start],
+                                   leading_edge)[0]
+
+    def fit_paths_many(self, js: list[int], z: np.ndarray, peaks: list[list[int]], iterations: int = 2,
+                       start: list[np.ndarray] | None = None,
+                       leading_edge: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
+        """:meth:`fit_paths` of several speakers at once (one numpy pass for all: the per-call cost dominates).
+
+        ``z`` is (S, L): row ``s`` is speaker ``js[s]``'s complex correlation; ``peaks[s]`` and
+        ``start[s]`` as in :meth:`fit_paths`. Returns ``[(tau, amp), ...]``, one per row.
+        """
+        js = np.asarray(js, dtype=np.int64)
+        n_rows, n_lags = z.shape
+        n_paths = np.array([len(p) for p in peaks])
+        width = int(n_paths.max())
+        valid = np.arange(width)[None, :] < n_paths[:, None]  # (S, Pmax): padded paths are not fitted
+        pk = np.array([list(p) + [p[0]] * (width - len(p)) for p in peaks], dtype=np.int64)
+        # single-path start: envelope power only at each peak and its two neighbours (all the parabola needs)
+        zp = z[np.arange(n_rows)[:, None, None], _clip_index(pk[:, :, None] + _STEP1, n_lags - 1)]
+        rows = (zp.real ** 2 + zp.imag ** 2).reshape(n_rows * width, 3)
+        tau = self._refine_rows(np.repeat(js, width), rows, np.ones(n_rows * width, dtype=np.int64))
+        tau = tau.reshape(n_rows, width) + pk
+        single = tau[:, 0].copy()
+        if start is not None:
+            for s, st in enumerate(start):
+                tau[s, :len(st)] = st
+        centre_gain = self._ctab[js, self._tab_half * self._tab_step]
+        amp = np.zeros((n_rows, width), dtype=np.complex128)
+        amp[:, 0] = z[np.arange(n_rows), pk[:, 0]] / centre_gain
+        fit = np.nonzero(n_paths > 1)[0]  # a single path keeps its parabola estimate
+        if len(fit):
+            t, a = self._fit_rows(js[fit], z[fit], tau[fit], valid[fit], iterations)
+            tau[fit], amp[fit] = t, a
+        out = []
+        for s in range(n_rows):
+            ts, am = tau[s, :n_paths[s]].copy(), amp[s, :n_paths[s]].copy()
+            if leading_edge:
+                ts[0] = self._leading_edge(int(js[s]), z[s], ts, am)
+            if abs(ts[0] - single[s]) > self.main_lobe_dec / 2:
+                ts[0] = single[s]
+            out.append((ts, am))
+        return out
+
+    def _fit_rows(self, js: np.ndarray, z: np.ndarray, tau: np.ndarray, valid: np.ndarray,
+                  iterations: int) -> tuple[np.ndarray, np.ndarray]:
+        """The alternation of :meth:`fit_paths_many` for rows with two paths or more (padded paths: ``~valid``)."""
+        n_rows, n_lags = z.shape
+        width = tau.shape[1]
+        lobe = self.main_lobe_dec
+        far = -1e9  # a padded path's delay: its template is 0 at every point
+        tau = np.where(valid, tau, far)
+        r_idx = np.arange(n_rows)
+        ctab, dtab = self._ctab.ravel(), self._dtab.ravel()
+        n_tab = self._ctab.shape[1]
+        tab_row = (js * n_tab)[:, None, None]
+        row_js = np.repeat(js, width)
+        eye = np.eye(width)
+        for _ in range(iterations):
+            centre = np.rint(tau).astype(np.int64)
+            # (padded paths sit at -1e9: never the latest; for the earliest, the first path stands in)
+            lo_i = np.maximum(0, np.where(valid, centre, centre[:, :1]).min(axis=1) - lobe)
+            hi_i = np.minimum(n_lags, centre.max(axis=1) + lobe + 2)
+            n_idx = hi_i - lo_i
+            n_fit = int(n_idx.max())
+            idx = lo_i[:, None] + np.arange(n_fit)[None, :]  # (S, N)
+            in_fit = idx < hi_i[:, None]
+            _clip_index(idx, n_lags - 1)
+            local = _clip_index(centre[:, :, None] + _STEP3, n_lags - 1)  # (S, P, 7)
+            points = np.concatenate([idx, local.reshape(n_rows, -1)], axis=1)
+            # template of each row's speaker at every point, for every path: (S, N + 7P, P)
+            # table position (points + half) * step - tau * step: the points are integers and the step an
+            # integer, so the fractional part (the interpolation weight) is the same for every point of a path
+            shift = -tau * self._tab_step
+            whole = np.floor(shift)
+            f = (shift - whole)[:, None, :]
+            k = ((points + self._tab_half) * self._tab_step)[:, :, None] + whole.astype(np.int64)[:, None, :]
+            outside = (k < 0) | (k >= n_tab - 1)
+            _clip_index(k, n_tab - 2)
+            k += tab_row
+            basis = ctab[k] + f * dtab[k]  # linear interpolation (:meth:`_interp`)
+            basis[outside] = 0.0
+            fit_basis = basis[:, :n_fit] * in_fit[:, :, None]
+            fit_h = fit_basis.conj().transpose(0, 2, 1)
+            gram = fit_h @ fit_basis
+            trace = np.diagonal(gram, axis1=1, axis2=2).real.sum(axis=1)
+            gram += (1e-12 * trace)[:, None, None] * eye  # (adds exact zeros off the diagonal)
+            amp = np.linalg.solve(gram, fit_h @ (z[r_idx[:, None], idx] * in_fit)[:, :, None])[:, :, 0]
+            # residual at each path's 7 local points with the other paths removed
+            loc = basis[:, n_fit:].reshape(n_rows, width, len(_STEP3), width)
+            own = np.diagonal(loc, axis1=1, axis2=3).transpose(0, 2, 1)  # (S, P, 7): path p at its own points
+            others = (loc @ amp[:, None, :, None])[..., 0] - own * amp[:, :, None]
+            r = z[r_idx[:, None, None], local] - others
+            rp = (r.real ** 2 + r.imag ** 2).reshape(n_rows * width, len(_STEP3))
+            best = np.argmax(rp[:, 1:-1], axis=1) + 1
+            tau = local.reshape(n_rows * width, -1)[np.arange(n_rows * width), best] \
+                + self._refine_rows(row_js, rp, best)
+            tau = np.where(valid, tau.reshape(n_rows, width), far)
         return tau, amp
 
     def split_first(self, j: int, z: np.ndarray, tau: np.ndarray, amp: np.ndarray, noise_power: float,
@@ -340,15 +440,24 @@ class MatchedFilterBank:
         rows = env[np.clip(idx[:, None] + np.arange(-1, 2)[None, :], 0, len(env) - 1)]
         return self._refine_rows(j, rows, np.ones(len(idx), dtype=np.int64))
 
-    def _refine_rows(self, j: int, rows: np.ndarray, at: np.ndarray) -> np.ndarray:
-        """Bias-corrected parabola through ``rows[r, at[r] - 1 : at[r] + 2]`` (envelope power), per row."""
-        r = np.arange(len(at))
-        a, b, c = (np.sqrt(rows[r, at + d]) for d in (-1, 0, 1))
+    def _refine_rows(self, j: int | np.ndarray, rows: np.ndarray, at: np.ndarray) -> np.ndarray:
+        """Bias-corrected parabola through ``rows[r, at[r] - 1 : at[r] + 2]`` (envelope power), per row.
+
+        ``j``: the speaker, or one per row.
+        """
+        flat = (np.arange(len(at)) * rows.shape[1] + at)[:, None] + _STEP1[None, :]
+        a, b, c = np.sqrt(rows.ravel()[flat]).T
         den = a - 2 * b + c
         ok = den < 0
         vertex = np.where(ok, 0.5 * (a - c) / np.where(ok, den, -1.0), 0.0)
-        table_v, table_t = self._tables[j]
-        return np.where(ok, np.interp(vertex, table_v, table_t), 0.0)
+        if np.ndim(j) == 0:
+            table_v, table_t = self._tables[j]
+            return np.where(ok, np.interp(vertex, table_v, table_t), 0.0)
+        # all speakers' tables in one np.interp (speaker s's shifted by s * _table_shift), each vertex
+        # clamped to its own table's ends first (np.interp's behaviour outside a table)
+        lo, hi = self._table_ends[:, 0][j], self._table_ends[:, 1][j]
+        shifted = np.minimum(np.maximum(vertex, lo), hi) + j * self._table_shift
+        return np.where(ok, np.interp(shifted, self._table_all[0], self._table_all[1]), 0.0)
 
     def cancel_cross_talk(self, j: int, z: np.ndarray, paths: dict[int, tuple[np.ndarray, np.ndarray]],
                           origin: int = 0) -> np.ndarray:
@@ -359,27 +468,47 @@ class MatchedFilterBank:
         A path of chirp i at stream lag tau with amplitude ``a`` in its own output appears
         in filter j as ``a * exp(2 pi i (kc_i - kc_j) tau D / nfft) * X_ij(m - tau)``.
         """
-        out = z.copy()
-        m = np.arange(len(z))
-        for i, (tau, amp) in paths.items():
-            tab = self._xtab.get((i, j))
-            if tab is None or i == j:
-                continue
-            for t, a in zip(tau, amp):
-                lo, hi = max(0, int(t) - self._tab_half), min(len(z), int(t) + self._tab_half + 1)
-                rot = np.exp(2j * np.pi * ((self._kc[i] - self._kc[j]) * ((origin + t) * self.decim % self.nfft))
-                             / self.nfft)
-                out[lo:hi] -= a * rot * self._interp(tab, m[lo:hi] - t)
+        return self.cancel_cross_talk_many([j], z[None, :], paths, origin)[0]
+
+    def cancel_cross_talk_many(self, js: list[int], z: np.ndarray, paths: dict[int, tuple[np.ndarray, np.ndarray]],
+                               origin: int = 0) -> np.ndarray:
+        """:meth:`cancel_cross_talk` for several speakers at once: ``z`` (S, L), row ``s`` speaker ``js[s]``'s."""
+        out = np.array(z, dtype=np.complex128, order="C")  # a copy
+        n_lags = out.shape[1]
+        pairs = [(r, i) for r, j in enumerate(js) for i in paths if i != j and (i, j) in self._xtab]
+        if not pairs:
+            return out
+        # every leaking path into every row at once: its row, source, delay, amplitude, carrier rotation
+        row = np.concatenate([np.full(len(paths[i][0]), r) for r, i in pairs])
+        who = np.concatenate([np.full(len(paths[i][0]), i) for _, i in pairs])
+        tau = np.concatenate([np.asarray(paths[i][0], dtype=float) for _, i in pairs])
+        amp = np.concatenate([np.asarray(paths[i][1]) for _, i in pairs])
+        tgt = np.asarray(js, dtype=np.int64)[row]
+        rot = np.exp(2j * np.pi * ((self._kc[who] - self._kc[tgt]) * ((origin + tau) * self.decim % self.nfft))
+                     / self.nfft)
+        m = tau.astype(np.int64)[:, None] + np.arange(-self._tab_half, self._tab_half + 1)[None, :]
+        inside = (m >= 0) & (m < n_lags)
+        x = (m - tau[:, None] + self._tab_half) * self._tab_step
+        n_tab = self._xstack.shape[2]
+        outside = ~inside | (x < 0) | (x >= n_tab - 1)
+        k = _clip_index(x.astype(np.int64), n_tab - 2)
+        f = x - k
+        k += ((tgt * self.n_speakers + who) * n_tab)[:, None]
+        leak = (amp * rot)[:, None] * (self._xstack.ravel()[k] + f * self._xdiff.ravel()[k])
+        leak[outside] = 0.0
+        # subtracted path by path in order (unbuffered), into the lags inside each row
+        np.subtract.at(out.ravel(), (row[:, None] * n_lags + m)[inside], leak[inside])
         return out
 
     def _interp(self, tab: np.ndarray, lag_dec: np.ndarray) -> np.ndarray:
         """Linear interpolation in a template table at decimated lags (0 outside the table)."""
         x = (np.asarray(lag_dec, float) + self._tab_half) * self._tab_step
-        inside = (x >= 0) & (x < len(tab) - 1)
-        x = np.where(inside, x, 0.0)
-        i = x.astype(np.int64)
+        outside = (x < 0) | (x >= len(tab) - 1)
+        i = _clip_index(x.astype(np.int64), len(tab) - 2)
         f = x - i
-        return np.where(inside, tab[i] * (1 - f) + tab[i + 1] * f, 0.0)
+        out = tab[i] * (1 - f) + tab[i + 1] * f
+        out[outside] = 0.0
+        return out
 
     def refine(self, j: int, env: np.ndarray, i: int) -> float:
         """Sub-sample offset (decimated samples, in [-0.5, 0.5]) of the peak at ``env[i]``.
@@ -392,6 +521,12 @@ class MatchedFilterBank:
             return 0.0
         vertex, true = self._tables[j]
         return float(np.interp(0.5 * (a - c) / den, vertex, true))
+
+
+def _clip_index(i: np.ndarray, hi: int) -> np.ndarray:
+    """``i`` limited to ``[0, hi]`` in place (np.clip's per-call overhead is ~10 us)."""
+    np.maximum(i, 0, out=i)
+    return np.minimum(i, hi, out=i)
 
 
 def _band_bins(spec: np.ndarray) -> tuple[int, int]:

@@ -31,7 +31,7 @@ still found next to its stronger reflections.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from typing import NamedTuple
 
 import numpy as np
@@ -97,6 +97,27 @@ def pick_first_path(env: np.ndarray, lo: int, hi: int, floor: float, bound: np.n
     -------
     Pick or None when no peak clears the bounds.
     """
+    steps = first_path_steps(env, lo, hi, floor, bound, sidelobe, lookback, threshold_db, rel_db,
+                             sidelobe_margin_db, expect, expect_threshold_db, max_later, clean is not None,
+                             clean_margin_db, clean_paths)
+    try:
+        peaks = next(steps)
+        while True:
+            peaks = steps.send(clean(peaks))
+    except StopIteration as done:
+        return done.value
+
+
+def first_path_steps(env: np.ndarray, lo: int, hi: int, floor: float, bound: np.ndarray, sidelobe: np.ndarray,
+                     lookback: int, threshold_db: float, rel_db: float, sidelobe_margin_db: float,
+                     expect: tuple[int, int] | None = None, expect_threshold_db: float | None = None,
+                     max_later: int = 4, clean: bool = False, clean_margin_db: float = -6.0,
+                     clean_paths: int = 3) -> Generator[list[int], np.ndarray, Pick | None]:
+    """:func:`pick_first_path` as a generator, so that the CLEAN fits of several speakers can be batched.
+
+    With ``clean``, it may yield the peaks to remove and expects the residual envelope
+    power (like ``env``) sent back; it returns the Pick (or None).
+    """
     cand = local_maxima(env, lo - lookback, hi)
     if not len(cand):
         return None
@@ -115,12 +136,12 @@ def pick_first_path(env: np.ndarray, lo: int, hi: int, floor: float, bound: np.n
     first = s
     earlier = np.nonzero((cand >= cand[s] - lookback) & (cand < cand[s])
                          & (power >= strongest * 10 ** (-rel_db / 10)))[0]
-    if len(earlier) and clean is not None:
+    if len(earlier) and clean:
         # CLEAN: remove the strongest paths, then look for an earlier one in what is left
         later = np.nonzero((cand > cand[s]) & (cand <= cand[s] + len(sidelobe)))[0]
         later = later[np.argsort(-power[later])][:clean_paths - 1]
         peaks = [int(cand[s])] + [int(cand[i]) for i in later]
-        res = clean(peaks)
+        res = yield peaks
         rc = local_maxima(res, int(cand[s]) - lookback, int(cand[s]) - 1)
         rp = res[rc]
         dist = np.minimum(np.abs(rc[:, None] - np.array(peaks)[None, :]), len(sidelobe) - 1)

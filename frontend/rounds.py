@@ -110,10 +110,11 @@ class Track:
         """
         steps = k - self.k
         innovation = t_s - self.predict(k)
-        bounded = float(np.clip(innovation, -self.max_dev * steps, self.max_dev * steps))
+        # (min/max of floats: np.clip on scalars costs ~10 us a call)
+        bounded = float(min(max(innovation, -self.max_dev * steps), self.max_dev * steps))
         self.t_s = self.predict(k) + self.alpha * bounded
-        self.rate_s = float(np.clip(self.rate_s + self.beta * bounded / steps,
-                                    self.period_s - self.max_dev, self.period_s + self.max_dev))
+        self.rate_s = float(min(max(self.rate_s + self.beta * bounded / steps, self.period_s - self.max_dev),
+                                self.period_s + self.max_dev))
         self.k = k
         return innovation
 

@@ -14,7 +14,9 @@ round's last chirp; the very first rounds wait for acquisition
 Per round: (1) first-path pick per speaker in its search window, gated
 against its track; (2) joint multi-path fit of each first path; (3) cross-talk
 cancellation between speakers and a second fit; (4) arrivals reported, tracks
-updated.
+updated. Each step runs for all speakers at once (the CLEAN fits of step 1, the
+fits of steps 2 and 3 are one batched fit each): per-call numpy overhead, not
+arithmetic, is the cost of these small problems.
 """
 
 from __future__ import annotations
@@ -30,13 +32,29 @@ from fgslam.tools.dataset import Dataset
 from frontend.chirps import waveform
 from frontend.config import FrontendConfig
 from frontend.matched import MatchedFilterBank
-from frontend.picking import pick_first_path
+from frontend.picking import first_path_steps
 from frontend.rounds import Track, fold_phases, round_start_phase
 
 log = logging.getLogger(__name__)
 
 #: arrivals more than this far below the loudest recent one are not believed (noise-free input), dB
 DYNAMIC_RANGE_DB = 80.0
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array, without its per-call overhead (same value: partition, mean of the middle)."""
+    k = len(x) // 2
+    if len(x) % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
+
+
+def _median_of(values: list[float]) -> float:
+    """Median of a few floats (as ``np.median``: the mean of the middle two of an even count)."""
+    v = sorted(values)
+    k = len(v) // 2
+    return float(v[k]) if len(v) % 2 else float((v[k - 1] + v[k]) / 2)
 
 
 class Arrival(NamedTuple):
@@ -150,7 +168,13 @@ class StreamingDetector:
         z = self.mf.baseband(seg, self._buf_start)
         self._env = np.concatenate([self._env, z], axis=1)
         power = z[:, ::4].real ** 2 + z[:, ::4].imag ** 2
-        self._floor = np.concatenate([self._floor, np.median(power, axis=1)[:, None]], axis=1)
+        k = power.shape[1] // 2  # the median per speaker (as np.median: partition, mean of the middle two)
+        if power.shape[1] % 2:
+            med = np.partition(power, k, axis=1)[:, k]
+        else:
+            part = np.partition(power, (k - 1, k), axis=1)
+            med = (part[:, k - 1] + part[:, k]) / 2
+        self._floor = np.concatenate([self._floor, med[:, None]], axis=1)
         self._buf = self._buf[self.mf.hop:]
         self._buf_start += self.mf.hop
 
@@ -248,7 +272,7 @@ class StreamingDetector:
         """Search window [lo, hi) per speaker, decimated lags."""
         cfg = self.cfg
         preds = [tr.predict(k) for tr in self._tracks if tr is not None]
-        center = float(np.median(preds))
+        center = _median_of(preds)
         out = []
         for tr in self._tracks:
             if tr is None:
@@ -259,52 +283,74 @@ class StreamingDetector:
             out.append((int(np.floor((c - hw) / self._dt)), int(np.ceil((c + hw) / self._dt)) + 1))
         return out
 
-    def _pick(self, j: int, k: int, lo: int, hi: int, region: np.ndarray, bound: np.ndarray, origin: int,
-              zreg: np.ndarray):
+    def _pick_steps(self, j: int, k: int, lo: int, hi: int, region: np.ndarray, bound: np.ndarray, origin: int,
+                    level: float):
         """Pick speaker ``j``'s first path in window [lo, hi) of ``region`` (lag ``origin`` at index 0).
 
-        Returns (Pick or None, jump): ``jump`` when the pick is a direct path earlier than the track.
+        A generator (see :func:`frontend.picking.first_path_steps`): it may yield the peaks
+        to remove (CLEAN) and expects the residual envelope back (:meth:`_run_picks`).
+        ``level``: the loudest recent pick's power (0: none yet). Returns
+        (Pick or None, jump, floor): ``jump`` when the pick is a direct path earlier than the
+        track; ``floor`` = (median floor, level used) or None when no floor was needed.
         """
         cfg, tr = self.cfg, self._tracks[j]
         n = region.shape[1]
         lo, hi = max(lo, 1), min(hi, n - 1)
         if hi <= lo:
-            return None, False
+            return None, False, None
         # noise floor: median envelope power just before the window, where this speaker's own
         # reverberation has not started (the period median would count it as noise)
         pre = region[j, max(0, lo - self._n_pre):lo]
-        floor = float(np.median(pre)) if len(pre) >= 16 else self._noise_floor(j, origin + lo, origin + hi)
+        median = _median(pre) if len(pre) >= 16 else self._noise_floor(j, origin + lo, origin + hi)
         # on noise-free input, the floor is bounded by the dynamic range below the loudest recent arrival
-        level = self._level or float(region[:, lo:hi].max())
-        floor = max(floor, level * 10 ** (-DYNAMIC_RANGE_DB / 10))
+        level = level or float(region[:, lo:hi].max())
+        floor = max(median, level * 10 ** (-DYNAMIC_RANGE_DB / 10))
         if floor <= 0:
-            return None, False
+            return None, False, (median, level)
         thr = cfg.threshold_db + (cfg.reacquire_extra_db if tr is None else 0.0)
         expect = None
         if tr is not None:
             p = tr.predict(k) / self._dt - origin
             expect = (int(np.floor(p - self._track_hw)), int(np.ceil(p + self._track_hw)) + 1)
-        clean = None
-        if cfg.clean_paths > 0:
-            def clean(peaks: list[int]) -> np.ndarray:
-                tau, amp = self.mf.fit_paths(j, zreg[j], peaks)
-                lo_c, hi_c = max(0, min(peaks) - self._lookback - 2), min(n, max(peaks) + 2)
-                m = np.arange(lo_c, hi_c)
-                res = region[j].copy()
-                r = zreg[j, lo_c:hi_c] - self.mf._interp(self.mf._ctab[j], m[:, None] - tau[None, :]) @ amp
-                res[lo_c:hi_c] = r.real ** 2 + r.imag ** 2
-                return res
-        pick = pick_first_path(region[j], lo, hi, floor, bound[j], self.mf.sidelobe[j], self._lookback, thr,
-                               cfg.first_path_rel_db, cfg.sidelobe_margin_db, expect, cfg.track_threshold_db,
-                               clean=clean, clean_margin_db=cfg.clean_margin_db, clean_paths=cfg.clean_paths)
+        pick = yield from first_path_steps(region[j], lo, hi, floor, bound[j], self.mf.sidelobe[j], self._lookback,
+                                           thr, cfg.first_path_rel_db, cfg.sidelobe_margin_db, expect,
+                                           cfg.track_threshold_db, clean=cfg.clean_paths > 0,
+                                           clean_margin_db=cfg.clean_margin_db, clean_paths=cfg.clean_paths)
         if pick is None or tr is None:
-            return pick, False
+            return pick, False, (median, level)
         late = (pick.index + origin) * self._dt - tr.predict(k)
         gate = cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1)
         if late > gate:
             log.debug("round %d speaker %d: pick %.2f ms after the prediction, dropped", k, j, late * 1e3)
-            return None, False  # a reflection: the direct path was missed
-        return pick, late < -gate
+            return None, False, (median, level)  # a reflection: the direct path was missed
+        return pick, late < -gate, (median, level)
+
+    def _run_picks(self, steps: dict, region: np.ndarray, zreg: np.ndarray) -> dict:
+        """Run :meth:`_pick_steps` generators (speaker -> generator) to the end; their CLEAN fits in one batch."""
+        done, asked = {}, {}
+        for j, g in steps.items():
+            try:
+                asked[j] = next(g)
+            except StopIteration as end:
+                done[j] = end.value
+        while asked:
+            js = list(asked)
+            fits = self.mf.fit_paths_many(js, zreg[js], [asked[j] for j in js])
+            again = {}
+            for j, (tau, amp) in zip(js, fits):
+                # the residual envelope with the fitted paths removed, where earlier peaks are searched
+                peaks = asked[j]
+                lo_c, hi_c = max(0, min(peaks) - self._lookback - 2), min(region.shape[1], max(peaks) + 2)
+                m = np.arange(lo_c, hi_c)
+                res = region[j].copy()
+                r = zreg[j, lo_c:hi_c] - self.mf._interp(self.mf._ctab[j], m[:, None] - tau[None, :]) @ amp
+                res[lo_c:hi_c] = r.real ** 2 + r.imag ** 2
+                try:
+                    again[j] = steps[j].send(res)
+                except StopIteration as end:
+                    done[j] = end.value
+            asked = again
+        return done
 
     def _process_round(self, k: int, windows: list[tuple[int, int]]) -> list[Arrival]:
         cfg = self.cfg
@@ -320,10 +366,22 @@ class StreamingDetector:
         leak = mf.cross_talk * (1 - np.eye(self.n_speakers)) * 10 ** (cfg.crosstalk_margin_db / 10)
         bound = (leak[:, :, None] * near[:, None, :]).max(axis=0)
         # 1. first-path pick per speaker, gated against the track
+        # (all speakers at once with the level before the round; a speaker whose floor the level raised
+        # by an earlier speaker's pick changes is picked again -- only on noise-free input)
+        origin = base + lo_all
+        spans = [(lo - origin, hi - origin) for lo, hi in windows]
+        level0 = self._level
+        batch = self._run_picks({j: self._pick_steps(j, k, lo, hi, region, bound, origin, level0)
+                                 for j, (lo, hi) in enumerate(spans)}, region, zreg)
+        dyn = 10 ** (-DYNAMIC_RANGE_DB / 10)
         picks: dict[int, tuple] = {}
-        for j, (lo, hi) in enumerate(windows):
-            pick, jump = self._pick(j, k, lo - base - lo_all, hi - base - lo_all, region, bound, base + lo_all,
-                                    zreg)
+        for j, (lo, hi) in enumerate(spans):
+            pick, jump, used = batch[j]
+            if used is not None and self._level != level0:
+                median, level = used
+                if max(median, (self._level or level) * dyn) != max(median, level * dyn):
+                    pick, jump, _ = self._run_picks({j: self._pick_steps(j, k, lo, hi, region, bound, origin,
+                                                                         self._level)}, region, zreg)[j]
             if pick is None:
                 self._misses[j] += 1
                 if self._tracks[j] is not None and self._misses[j] >= cfg.lost_after_rounds:
@@ -338,31 +396,36 @@ class StreamingDetector:
                 self._misses[j] += 1
             picks = {}
         # 2. sub-sample timing: joint fit of each first path with its strongest later paths
-        paths = {}
         negligible = 10 ** (cfg.negligible_db / 10)
+        peaks = {}
         for j, (pick, _) in picks.items():
-            peaks = [pick.index]
+            peaks[j] = [pick.index]
             if cfg.multipath_fit:
                 # only the later paths whose main lobe or side lobes reach the first path matter
                 p1 = region[j, pick.index]
                 for q in pick.later[:cfg.multipath_max_paths - 1]:
                     if region[j, q] * mf.sidelobe[j, min(q - pick.index, mf.sidelobe.shape[1] - 1)] > negligible * p1:
-                        peaks.append(q)
-            paths[j] = mf.fit_paths(j, zreg[j], peaks, leading_edge=cfg.leading_edge)
+                        peaks[j].append(q)
+        paths = {}
+        if picks:  # all speakers in one numpy pass
+            js = list(picks)
+            paths = dict(zip(js, mf.fit_paths_many(js, zreg[js], [peaks[j] for j in js],
+                                                   leading_edge=cfg.leading_edge)))
         # 3. remove the neighbours' fitted paths leaking through each filter (cross-talk), fit again
         for _ in range(cfg.crosstalk_iterations if len(paths) > 1 else 0):
-            new_paths = {}
+            refit = []
             for j, (tau, amp) in paths.items():
                 p1 = region[j, int(round(tau[0]))]
                 c = int(round(tau[0]))
                 lo_n, hi_n = max(0, c - mf.n_chirp_dec), c + mf.n_chirp_dec + 1
                 leaks = [region[i, lo_n:hi_n].max() * mf.cross_talk[i, j] for i in paths if i != j]
-                if not leaks or max(leaks) <= negligible * p1:
-                    new_paths[j] = (tau, amp)  # no neighbour loud and near enough to bias this one
-                    continue
-                new_paths[j] = mf.fit_paths(j, mf.cancel_cross_talk(j, zreg[j], paths, base + lo_all),
-                                            [int(round(t)) for t in tau], start=tau, leading_edge=cfg.leading_edge)
-            paths = new_paths
+                if leaks and max(leaks) > negligible * p1:
+                    refit.append(j)  # else no neighbour loud and near enough to bias this one
+            if refit:
+                cleaned = mf.cancel_cross_talk_many(refit, zreg[refit], paths, base + lo_all)
+                fits = mf.fit_paths_many(refit, cleaned, [[int(round(t)) for t in paths[j][0]] for j in refit],
+                                         start=[paths[j][0] for j in refit], leading_edge=cfg.leading_edge)
+                paths = {**paths, **dict(zip(refit, fits))}
         self._level *= 0.99  # the level forgets over ~100 rounds
         # 4. a reflection inside the first path's main lobe: fit two paths there, keep the earlier
         if cfg.split_gain_db is not None:
@@ -402,12 +465,12 @@ class StreamingDetector:
             else:
                 innovation = tr.update(k, t_s)
             self._misses[j] = 0
-            quality = float(np.clip((pick.snr_db - cfg.threshold_db) / 20.0, 0.0, 1.0)
+            quality = float(min(max((pick.snr_db - cfg.threshold_db) / 20.0, 0.0), 1.0)
                             * np.exp(-0.5 * (innovation / self._hw0) ** 2))
             if k >= 0:
                 out.append(Arrival(k, j, t_s, pick.snr_db, quality, pick.rel_db))
         if preds:
-            self._last_center = (k, float(np.median(list(preds.values()))))
+            self._last_center = (k, _median_of(list(preds.values())))
         if all(tr is None for tr in self._tracks):
             # every speaker lost: acquire again from here, continuing the round count
             self._next_k = None

@@ -28,6 +28,8 @@ CLEAN_TOL_S = 1e-6
 ECHO_TOL_S = 5e-6
 #: streaming vs batch
 STREAM_TOL_S = 1e-6
+#: several speakers' multi-path fits in one batch vs one at a time (rounding only), s
+BATCH_TOL_S = 1e-12
 #: range accuracy at 20 dB in-band SNR (per-chirp band), median, m
 NOISY_MEDIAN_M = 0.005
 
@@ -76,6 +78,32 @@ def test_matched_filter_recovers_integer_and_fractional_delays():
         i = int(np.argmax(env))
         t_s = (i + mf.refine(2, env, i)) * mf.dt_s
         assert abs(t_s - delay / FS_HZ) < CLEAN_TOL_S
+
+
+def test_batched_fits_equal_one_speaker_at_a_time():
+    """fit_paths_many / cancel_cross_talk_many (rows padded to the most paths) = per-speaker calls."""
+    mf = MatchedFilterBank(CHIRPS, FS_HZ)
+    truth = schedule(1, first_s=0.01)[0]
+    echoes = [[(0.002, 2.0), (0.0045, 1.2)]] * 4
+    x = recording(CHIRPS, FS_HZ, truth[None, :], 0.2, echoes=echoes)
+    z = mf.baseband(x[:mf.nfft])
+    direct = np.rint(truth * FS_HZ / mf.decim).astype(int)
+    echo = [int(round((t + 0.002) * FS_HZ / mf.decim)) for t in truth]
+    late = [int(round((t + 0.0045) * FS_HZ / mf.decim)) for t in truth]
+    # 1, 2, 3 and 2 paths: the batch pads rows to 3
+    peaks = [[direct[0]], [direct[1], echo[1]], [direct[2], echo[2], late[2]], [direct[3], echo[3]]]
+    batch = mf.fit_paths_many([0, 1, 2, 3], z, peaks)
+    for j in range(4):
+        tau, amp = mf.fit_paths(j, z[j], peaks[j])
+        assert np.allclose(batch[j][0], tau, rtol=0, atol=BATCH_TOL_S / mf.dt_s)
+        assert np.allclose(batch[j][1], amp, rtol=1e-9, atol=0)
+    assert abs(batch[2][0][0] * mf.dt_s - truth[2]) < ECHO_TOL_S  # the fit found the direct path
+    paths = dict(enumerate(batch))
+    cleaned = mf.cancel_cross_talk_many([1, 3], z[[1, 3]], paths)
+    for row, j in enumerate((1, 3)):
+        one = mf.cancel_cross_talk(j, z[j], paths)
+        assert np.allclose(cleaned[row], one, rtol=0, atol=1e-12 * np.abs(z[j]).max())
+        assert not np.allclose(one, z[j])  # the neighbours' leakage was removed
 
 
 def test_clean_recording_all_rounds_exact():

@@ -4,8 +4,9 @@ Grid: RT60 0.15 / 0.3 / 0.5 s x in-band SNR 20 / 10 / 5 / 0 dB x 4 speakers
 (6 m x 4.5 m x 3 m room) and 6 speakers (8 m x 6 m x 3 m hall). For each
 dataset: detection rate, median and 95th-percentile absolute range error
 (m, |t - t_true| * c) against ``groundtruth/arrivals.csv``, share of errors
-over 10 cm, and speed as multiples of real time (one core; batch includes
-reading the FLAC file, streaming feeds 4096-sample blocks from memory).
+over 10 cm, and speed as multiples of real time in CPU time (``time.process_time``,
+one thread; batch includes the set-up and reading the FLAC file, streaming the set-up
+and feeding 4096-sample blocks from memory).
 
 Simulated datasets are cached in /tmp/fgslam-bench-cache (delete to regenerate).
 
@@ -21,7 +22,8 @@ import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core: CPU time = time on one core
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # this script is called frontend.py: keep its folder off the path so 'frontend' is the package
 sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
@@ -65,13 +67,13 @@ def score(ds, arr) -> dict:
 def stream_speed(ds, cfg: FrontendConfig, block: int = 4096) -> tuple[float, float]:
     """(real-time factor, max |t_stream - t_batch| us) of the streaming detector fed ``block`` samples."""
     x = ds.audio.read()
+    t0 = time.process_time()
     det = StreamingDetector(ds, ds.audio.fs_hz, cfg)
-    t0 = time.perf_counter()
     found = []
     for s in range(0, len(x), block):
         found += det.push(x[s:s + block])
     found += det.flush()
-    dt = time.perf_counter() - t0
+    dt = time.process_time() - t0
     return len(x) / ds.audio.fs_hz / dt, to_arrivals(found)
 
 
@@ -90,9 +92,9 @@ def main() -> None:
         for rt in rt60s:
             for snr in snrs:
                 ds = load_dataset(dataset(rt, snr, n, duration_s, args.seed))
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 arr = detect(ds, cfg, progress=False)
-                batch_x = ds.audio.duration_s / (time.perf_counter() - t0)
+                batch_x = ds.audio.duration_s / (time.process_time() - t0)
                 stream_x, arr_s = stream_speed(ds, cfg)
                 same = len(arr_s) == len(arr) and np.array_equal(arr_s.round, arr.round) \
                     and np.array_equal(arr_s.speaker, arr.speaker)
