@@ -51,6 +51,8 @@ def test_scenario_file_and_flags(tmp_path):
     (["validate", "/nonexistent/folder"], "not a folder"),
     (["info", "/nonexistent/folder"], "not a folder"),
     (["simulate", "/tmp/x", "--scenario", "/nonexistent.toml"], "not found"),
+    (["simulate", "/tmp/x", "--dimension", "5"], "invalid choice"),
+    (["run"], "required: DATASET"),
 ])
 def test_bad_input_one_line_exit_2(args, expected):
     res = run_cli(*args)

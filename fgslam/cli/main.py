@@ -17,8 +17,15 @@ EXIT_USER_ERROR = 2
 log = logging.getLogger("fgslam")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Argument errors as one line (and exit code 2), pointing to ``--help`` instead of printing usage."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="fgslam",
         description="Acoustic SLAM: map loudspeakers and track one microphone from chirp arrival times.",
         epilog="Run 'fgslam COMMAND --help' for the options of a command. Units are SI (m, s, Hz) unless named.")
@@ -35,10 +42,6 @@ def build_parser() -> argparse.ArgumentParser:
             raise
         module.add_parser(sub)
     return parser
-
-
-class _ArgumentParserExit(Exception):
-    pass
 
 
 def main(argv: list[str] | None = None) -> int:
