@@ -26,14 +26,18 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
         raise FgslamError(f"--backends: '{','.join(unknown)}' unknown, expected some of {', '.join(BACKENDS)}")
     load_run_config(config)  # refuse a bad configuration before any work
     loaded = [load_dataset(d) for d in datasets]
-    if out_dir is None:
-        out_dir = new_run_dir("compare")
-        point_latest(out_dir)
-    out_dir = Path(out_dir)
+    latest = out_dir is None
+    out_dir = Path(new_run_dir("compare") if out_dir is None else out_dir)
     records = []
+    folders: set[str] = set()
     for ds_dir, ds in zip(datasets, loaded):
+        folder, n = ds.name, 1
+        while folder in folders:  # two datasets of one name must not share (and overwrite) a folder
+            n += 1
+            folder = f"{ds.name}_{n}"
+        folders.add(folder)
         for backend in backends:
-            run_dir = out_dir / ds.name / backend
+            run_dir = out_dir / folder / backend
             log.info("%s: %s", ds.name, backend)
             try:
                 run_dataset(load_dataset(ds_dir), backend, run_dir, config=config, progress=progress)
@@ -41,4 +45,7 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
             except FgslamError as exc:
                 log.warning("%s on %s failed: %s", backend, ds.name, exc)
                 records.append(load_run(ds, backend, run_dir, error=str(exc)))
-    return write_report(records, out_dir)
+    paths = write_report(records, out_dir)
+    if latest:
+        point_latest(out_dir)  # only once the report is complete
+    return paths

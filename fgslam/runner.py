@@ -99,13 +99,13 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
     t_start = time.perf_counter()
 
     # 2. frontend, when only audio is there
-    if ds.arrivals is None and ds.audio is not None:
+    detected = ds.arrivals is None and ds.audio is not None
+    if detected:
         from frontend.pipeline import detect
 
         t0 = time.perf_counter()
         ds.arrivals = detect(ds, sections["frontend"], progress=progress)
         runtime["frontend"] = time.perf_counter() - t0
-        save_arrivals(ds.arrivals, ds.speaker_ids, out_dir / ARRIVALS)
         log.info("frontend: %d arrivals in %.2f s", len(ds.arrivals), runtime["frontend"])
 
     # 3. backend
@@ -115,6 +115,8 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
     runtime["total"] = time.perf_counter() - t_start
 
     # 4. results
+    if detected:  # written with the results, so a failed run leaves no partial folder behind
+        save_arrivals(ds.arrivals, ds.speaker_ids, out_dir / ARRIVALS)
     effective = {"run": {"backend": backend, "dataset": str(ds.root or ds.name)}, **sections}
     return write_results(out_dir, ds, est, sections_to_toml(effective), runtime,
                          metrics_mask=scoring_mask(ds, est.t_s))

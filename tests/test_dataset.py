@@ -165,8 +165,10 @@ def datasets(draw) -> Dataset:
 
     n = draw(st.integers(1, 30))
     rounds = np.array(sorted(draw(st.lists(st.integers(0, 10_000), min_size=n, max_size=n, unique=True))))
+    period_s = draw(st.floats(1e-3, 10))
+    offset_s = np.array(draw(st.lists(st.floats(0, 0.2), min_size=n, max_size=n))) * period_s
     arrivals = Arrivals(round=rounds, speaker=np.zeros(n, dtype=np.int64),
-                        t_s=np.array(draw(st.lists(finite, min_size=n, max_size=n))),
+                        t_s=rounds * period_s + offset_s,  # on the emission schedule, as the loader checks
                         snr_db=draw(st.none() | st.just(np.linspace(0, 30, n))))
     m = draw(st.integers(1, 30))
     tdoa = None
@@ -178,9 +180,9 @@ def datasets(draw) -> Dataset:
     odo = Track(t_s=times(k, strict=True), position_m=np.array(draw(st.lists(
         st.lists(finite, min_size=dim, max_size=dim), min_size=k, max_size=k))),
         yaw_rad=draw(st.none() | st.just(np.linspace(-3, 3, k))))
-    return Dataset(name=draw(st.text("abc-_ 0123", min_size=1, max_size=10)), dimension=dim, speakers=speakers,
+    return Dataset(name=draw(st.text("abc-_0123", min_size=1, max_size=10)), dimension=dim, speakers=speakers,
                    speed_of_sound_mps=draw(st.floats(300, 360)),
-                   emission=Emission(period_s=draw(st.floats(1e-3, 10)), first_s=draw(st.none() | finite),
+                   emission=Emission(period_s=period_s, first_s=draw(st.none() | finite),
                                      clock=draw(st.sampled_from(["stable", "unknown"]))),
                    start=draw(st.none() | vec.map(lambda p: StartPrior(p, 0.1))),
                    odometry_noise=draw(st.none() | st.just(OdometryNoise(0.02, 0.01))),
@@ -237,6 +239,8 @@ MALFORMED_CSV = [
     ("empty file", "groundtruth/trajectory.csv", "", "groundtruth/trajectory.csv: empty file"),
     ("header only", "arrivals.csv", "round,speaker,t_s\n", "arrivals.csv: no data rows"),
     ("3D columns in 2D", "groundtruth/trajectory.csv", "t_s,x_m,y_m,z_m\n0,0,0,0\n", "column 'z_m' not allowed"),
+    ("off the schedule", "arrivals.csv", "round,speaker,t_s\n0,S0,0.1\n1,S0,0.35\n2,S0,0.6\n3,S0,0.85\n90,S0,0.9\n",
+     "arrivals.csv: line 6: round 90 at t_s = 0.9 does not fit the emission schedule"),
     ("duplicate arrival", "arrivals.csv", "round,speaker,t_s\n0,S0,0.1\n0,S0,0.2\n", "round 0 speaker 'S0' appears twice"),
     ("fractional round", "arrivals.csv", "round,speaker,t_s\n0.5,S0,0.1\n", "column 'round' = '0.5', expected a non-negative integer"),
     ("ragged row", "tdoa.csv", "t_s,speaker_a,speaker_b,range_diff_m\n0,S0,S1\n", "tdoa.csv: line 2: expected 4 comma-separated"),
@@ -262,6 +266,13 @@ def test_malformed_csv_refused(tmp_path, name, text, expected):
         load_dataset(root)
     assert expected in str(err.value)
     assert str(err.value).startswith(name)
+
+
+def test_csv_with_byte_order_mark_loads(tmp_path):
+    """Spreadsheets export CSV with a UTF-8 byte order mark; it is not part of the first column's name."""
+    files = {**FILES, "odometry.csv": "\ufeff" + FILES["odometry.csv"]}
+    ds = load_dataset(write_hand_dataset(tmp_path / "d", files=files))
+    assert ds.odometry.t_s.tolist() == [0.0, 0.1, 0.2]
 
 
 def test_unreadable_audio_refused(tmp_path):

@@ -348,7 +348,7 @@ class Problem:
         else:
             for j, s in enumerate(self.ds.speakers):
                 if s.position is not None:
-                    g.add(_point_prior(L(j), s.position, max(s.position_sigma_m, TIGHT_SIGMA)))
+                    g.add(point_prior(L(j), s.position, max(s.position_sigma_m, TIGHT_SIGMA)))
             if self.ds.start is not None:
                 start = self.ds.start
                 sigma = max(start.sigma_m, TIGHT_SIGMA)
@@ -375,7 +375,7 @@ class Problem:
         """Weak priors on every variable at ``st``: the fallback for an indeterminate system."""
         g = gtsam.NonlinearFactorGraph()
         for j in np.nonzero(self.active)[0]:
-            g.add(_point_prior(L(j), st.speakers_m[j], sigma_m))
+            g.add(point_prior(L(j), st.speakers_m[j], sigma_m))
         for i in range(n):
             g.add(_pose_prior(X(i), self.pose(st.position_m[i], st.yaw_rad[i]), self.d, sigma_m, 1.0))
             g.add(gtsam.PriorFactorDouble(B(i), float(st.bias_m[i]), gtsam.noiseModel.Isotropic.Sigma(1, 10 * sigma_m)))
@@ -404,7 +404,8 @@ def _robust(cfg: GraphConfig, base):
     return gtsam.noiseModel.Robust.Create(est, base)
 
 
-def _point_prior(key: int, p: np.ndarray, sigma: float):
+def point_prior(key: int, p: np.ndarray, sigma: float) -> gtsam.NonlinearFactor:
+    """An isotropic prior (sigma in m) on the 2D or 3D point ``key``."""
     p = np.asarray(p, float)
     noise = gtsam.noiseModel.Isotropic.Sigma(len(p), sigma)
     return gtsam.PriorFactorPoint2(key, p, noise) if len(p) == 2 else gtsam.PriorFactorPoint3(key, p, noise)

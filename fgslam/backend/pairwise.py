@@ -23,6 +23,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
+from fgslam.backend.graph import point_prior
 from fgslam.backend.tdoa_factor import IntervalMeasurements, hermite_coefficients, interval_factor
 from fgslam.backend.tdoa_init import initial_speakers, initial_track, refine_position, search_start
 from fgslam.errors import SolverError
@@ -182,12 +183,6 @@ def _box(known_m: np.ndarray, cfg: PairwiseConfig) -> tuple | None:
 
 
 # --------------------------------------------------------------------------- graph pieces
-def _point_prior(key: int, value: np.ndarray, sigma: float) -> gtsam.NonlinearFactor:
-    noise = gtsam.noiseModel.Isotropic.Sigma(len(value), sigma)
-    cls = gtsam.PriorFactorPoint3 if len(value) == 3 else gtsam.PriorFactorPoint2
-    return cls(key, np.asarray(value, dtype=np.float64), noise)
-
-
 def _motion_factor(prob: _Problem, k: int, psd: np.ndarray) -> gtsam.NonlinearFactor:
     cls = gtsam.WnoaMotionFactorPoint3 if len(psd) == 3 else gtsam.WnoaMotionFactorPoint2
     t = prob.knot_t_s
@@ -229,15 +224,15 @@ def _global_priors(ds: Dataset, prob: _Problem, cfg: PairwiseConfig, pairs: np.n
             values.insert(L(int(j)), prob.anchors_m[j].copy())
         spk = ds.speakers[j]
         if spk.position is not None:
-            graph.add(_point_prior(L(int(j)), spk.position, spk.position_sigma_m))
+            graph.add(point_prior(L(int(j)), spk.position, spk.position_sigma_m))
     return graph
 
 
 def _first_state_priors(ds: Dataset, cfg: PairwiseConfig) -> gtsam.NonlinearFactorGraph:
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(_point_prior(V(0), np.zeros(ds.dimension), cfg.velocity_prior_sigma_mps))
+    graph.add(point_prior(V(0), np.zeros(ds.dimension), cfg.velocity_prior_sigma_mps))
     if ds.start is not None:
-        graph.add(_point_prior(X(0), ds.start.position, max(ds.start.sigma_m, 1e-3)))
+        graph.add(point_prior(X(0), ds.start.position, max(ds.start.sigma_m, 1e-3)))
     return graph
 
 

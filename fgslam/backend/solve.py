@@ -196,20 +196,30 @@ def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
             marg[int(j)] = np.sqrt(np.diag(isam.marginalCovariance(L(int(j)))))
         except RuntimeError:
             pass
-    u = np.array(update_ms) if update_ms else np.zeros(1)
     info = {"backend": "isam2", "init_s": t_init, "bootstrap_rounds": n, "rebootstraps": rebootstraps,
-            "update_ms": {"median": float(np.median(u)), "p95": float(np.percentile(u, 95)),
-                          "max": float(u.max()), "n": len(update_ms),
-                          # cost growth: median per-update time of each block of 1000 updates
-                          "median_per_1000": [float(np.median(u[a:a + 1000])) for a in range(0, len(u), 1000)]},
-            # every update, in s, for the report's update-time plot
-            "update_times_s": [round(x * 1e-3, 7) for x in update_ms],
+            **update_stats(update_ms),
             "predict_ms_median": float(np.median(predict_ms)) if predict_ms else 0.0,
             "error_final": graph_all.error(result)}
     if gcfg.pose_covariance:
         info["pose_sigma_m"] = [np.sqrt(np.diag(isam.marginalCovariance(X(i))))[-problem.d:].tolist()
                                 for i in range(K)]
     return estimate_from_state(problem, final, marg, info)
+
+
+def update_stats(update_ms: list[float]) -> dict:
+    """``info`` entries for per-round iSAM2 update times (ms): summary, growth, and every update (s).
+
+    Without any update (the bootstrap covered every round) the summary is empty, not zeros.
+    """
+    u = np.asarray(update_ms, dtype=float)
+    if len(u) == 0:
+        return {"update_ms": {"n": 0}, "update_times_s": []}
+    return {"update_ms": {"median": float(np.median(u)), "p95": float(np.percentile(u, 95)), "max": float(u.max()),
+                          "n": len(u),
+                          # cost growth: median per-update time of each block of 1000 updates
+                          "median_per_1000": [float(np.median(u[a:a + 1000])) for a in range(0, len(u), 1000)]},
+            # every update, in s, for the report's update-time plot
+            "update_times_s": [round(x * 1e-3, 7) for x in u]}
 
 
 def relinearize_thresholds(d: int, acfg: Isam2Config) -> gtsam.ISAM2ThresholdMap:

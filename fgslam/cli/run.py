@@ -20,7 +20,7 @@ def add_parser(sub) -> None:
                                    "truth exists) and config.toml into DIR. A dataset with only tdoa.csv goes to "
                                    "the pairwise solver (batch or isam2).",
                        epilog="Configuration: one TOML file of sections ([frontend], [graph], [init], [isam2], "
-                              "[pairwise], [pf]); defaults are in code, the effective configuration is written "
+                              "[pairwise], [pf], [online]); defaults are in code, the effective configuration is written "
                               "to DIR/config.toml. Flags override the file, e.g. --set graph.range_sigma_m=0.002.")
     p.add_argument("dataset", metavar="DATASET", help="dataset folder (holding dataset.toml)")
     p.add_argument("--backend", choices=list(BACKENDS), default="batch", help="estimator (default: batch)")
@@ -99,7 +99,9 @@ def summary_table(metrics: dict, backend: str, out: Path) -> str:
         rows.append(("latency (vs ref)", ", ".join(f"{k} {v * 1e3:.3f} ms" for k, v in info["latency_s"].items())))
     if "update_ms" in info:
         u = info["update_ms"]
-        rows.append(("iSAM2 update median / p95 / max", f"{u['median']:.2f} / {u['p95']:.2f} / {u['max']:.2f} ms"))
+        rows.append(("iSAM2 update median / p95 / max",
+                     f"{u['median']:.2f} / {u['p95']:.2f} / {u['max']:.2f} ms" if u.get("n")
+                     else "none: the batch bootstrap covered every round"))
     for key, v in (metrics.get("runtime_s") or {}).items():
         rows.append((f"time {key}", f"{v:.2f} s"))
     rows.append(("results", str(out)))

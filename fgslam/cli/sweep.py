@@ -33,11 +33,10 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     spec = load_sweep(args.sweep)
     rows = run_sweep(spec, scheduler=args.scheduler, n_workers=args.workers, progress=not args.no_progress)
-    out = args.out
-    if out is None:
-        out = new_run_dir("sweep")
-        point_latest(out)
+    out = args.out or new_run_dir("sweep")
     written = write_sweep(rows, aggregate(rows, spec), spec.grid, spec.backends, out)
+    if args.out is None:
+        point_latest(out)  # only once the summary is complete
     print(written[1].read_text())
     failed = sum(1 for r in rows if r["error"])
     print(f"{len(rows)} runs, {failed} failed; results in {out}")

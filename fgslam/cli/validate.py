@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from fgslam.errors import AudioError
 from fgslam.tools.dataset import load_dataset
 
 log = logging.getLogger(__name__)
@@ -22,6 +23,9 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     ds = load_dataset(args.dataset)
     if ds.audio is not None:
-        ds.audio.read(0, min(ds.audio.frames, 4096))  # decode a block: a corrupt stream fails here
+        decoded = sum(len(block) for block in ds.audio.blocks(1 << 16))  # a corrupt stream fails here
+        if decoded < ds.audio.frames:
+            raise AudioError(f"{ds.audio.file}: decodes to {decoded} of the {ds.audio.frames} samples its "
+                             "header announces (truncated file?)")
     log.info("%s: valid fgslam dataset (version 1, %dD, %d speakers)", args.dataset, ds.dimension, len(ds.speakers))
     return 0

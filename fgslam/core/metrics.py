@@ -43,33 +43,41 @@ def interpolate_track(t_s: np.ndarray, track_t_s: np.ndarray, track_m: np.ndarra
 
 
 def trajectory_errors(t_s: np.ndarray, est_m: np.ndarray, truth_t_s: np.ndarray, truth_m: np.ndarray,
-                      speakers_est: dict[str, np.ndarray] | None = None,
-                      speakers_true: dict[str, np.ndarray] | None = None,
-                      mask: np.ndarray | None = None, known: set[str] | frozenset = frozenset()) -> dict:
-    """Trajectory and speaker errors, raw and after rigid alignment of the trajectory.
+                      mask: np.ndarray | None = None) -> tuple[dict, tuple[np.ndarray, np.ndarray] | None]:
+    """Trajectory errors, raw and after rigid alignment, and the alignment (None without overlap).
 
-    Estimates outside the truth's time span are not scored. ``mask`` (N,) selects
-    the poses to score (e.g. flight part only). Speakers in ``known`` (given to
-    the solver) are listed but left out of the ``speaker_error`` summary, which
-    is over mapped speakers only.
+    Estimates outside the truth's time span are not scored; ``mask`` (N,) selects
+    the poses to score (e.g. flight part only).
     """
     inside = (t_s >= truth_t_s[0]) & (t_s <= truth_t_s[-1])
     if mask is not None:
         inside &= mask
     t, est = t_s[inside], est_m[inside]
     if len(t) == 0:
-        return {}
+        return {}, None
     truth = interpolate_track(t, truth_t_s, truth_m)
-    out: dict = {"trajectory": error_stats(np.linalg.norm(est - truth, axis=1))}
     rot, trans = rigid_align(est, truth)
-    out["trajectory_aligned"] = error_stats(np.linalg.norm(est @ rot.T + trans - truth, axis=1))
-    if speakers_est and speakers_true:
-        common = [s for s in speakers_est if s in speakers_true]
-        out["speakers"] = {s: float(np.linalg.norm(speakers_est[s] - speakers_true[s])) for s in common}
+    return ({"trajectory": error_stats(np.linalg.norm(est - truth, axis=1)),
+             "trajectory_aligned": error_stats(np.linalg.norm(est @ rot.T + trans - truth, axis=1))},
+            (rot, trans))
+
+
+def speaker_errors(speakers_est: dict[str, np.ndarray], speakers_true: dict[str, np.ndarray],
+                   known: set[str] | frozenset = frozenset(),
+                   alignment: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Per-speaker position errors (m), raw and, given a trajectory alignment, aligned.
+
+    Speakers in ``known`` (given to the solver) are listed but left out of the
+    ``speaker_error`` summary, which is over mapped speakers only.
+    """
+    common = [s for s in speakers_est if s in speakers_true]
+    out: dict = {"speakers": {s: float(np.linalg.norm(speakers_est[s] - speakers_true[s])) for s in common}}
+    if alignment is not None:
+        rot, trans = alignment
         out["speakers_aligned"] = {s: float(np.linalg.norm(speakers_est[s] @ rot.T + trans - speakers_true[s]))
                                    for s in common}
-        mapped = [s for s in common if s not in known]
-        if mapped:
-            errs = np.array([out["speakers"][s] for s in mapped])
-            out["speaker_error"] = {"median_m": float(np.median(errs)), "max_m": float(np.max(errs))}
+    mapped = [s for s in common if s not in known]
+    if mapped:
+        errs = np.array([out["speakers"][s] for s in mapped])
+        out["speaker_error"] = {"median_m": float(np.median(errs)), "max_m": float(np.max(errs))}
     return out

@@ -262,8 +262,8 @@ def run_online(ds: Dataset, out_dir: str | Path, config: dict | str | Path | Non
     try:
         est = session.estimate()
     except FgslamError as exc:
-        if not stats.interrupted and not session.found:
-            raise
+        if not stats.interrupted:
+            raise  # an unsolvable stream is an error, as in fgslam run; only Ctrl-C writes what there is
         error = str(exc)
         log.warning("no estimate: %s", error)
         est = Estimate(t_s=np.zeros(0), position_m=np.zeros((0, ds.dimension)), yaw_rad=np.zeros(0))

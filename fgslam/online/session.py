@@ -40,7 +40,7 @@ from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.measurements import Rounds, build_rounds
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.backend.solve import (Isam2Config, estimate_from_state, read_round, relinearize_thresholds,
-                                  start_isam2)
+                                  start_isam2, update_stats)
 from fgslam.errors import ConfigError, SolverError
 from fgslam.estimate import Estimate
 from fgslam.online.source import OdometryStream
@@ -439,14 +439,12 @@ class OnlineSession:
                 marg[int(j)] = np.sqrt(np.diag(isam.marginalCovariance(L(int(j)))))
             except RuntimeError:
                 pass
-        u = np.array(self.update_ms) if self.update_ms else np.zeros(1)
         info = {"backend": "online-isam2" if self.lag_s <= 0 else "online-fixed-lag", "lag_s": self.lag_s,
                 "marginalised_rounds": self._frozen,
                 "bootstrap_rounds": int(K - len(self.update_ms)),
                 "bootstrap_s": self.bootstrap_s, "rebootstraps": self.rebootstraps,
                 "dropped_rounds": self.dropped_rounds,
-                "update_ms": {"median": float(np.median(u)), "p95": float(np.percentile(u, 95)),
-                              "max": float(u.max()), "n": len(self.update_ms)},
+                **update_stats(self.update_ms),
                 "predict_ms_median": float(np.median(self.predict_ms)) if self.predict_ms else 0.0,
                 "error_final": self.graph_all.error(result), "final_polish": polish}
         if self.gcfg.pose_covariance and self.lag_s <= 0:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from fgslam.errors import ConfigError
+from fgslam.tools.dataset import is_safe_name
 
 
 def _opt(default, help: str, **kw):
@@ -71,6 +72,8 @@ class Scenario:
 
     def __post_init__(self) -> None:
         check = [
+            (self.seed >= 0, "seed", "a non-negative integer"),
+            (is_safe_name(self.name), "name", "a name without '/', '\\' or '..' (it names result folders)"),
             (self.dimension in (2, 3), "dimension", "2 or 3"),
             (len(self.room_m) == 3 and min(self.room_m) > 0, "room_m", "three positive sizes in m"),
             (self.rt60_s >= 0, "rt60_s", "a number >= 0"),

@@ -76,7 +76,7 @@ def read_table(path: Path, name: str, kinds: dict[str, str], required: list[str]
         Naming the file, the line and what was expected.
     """
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a BOM (spreadsheet export) is not part of the header
     except (OSError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{name}: cannot read ({exc.__class__.__name__}: {exc})") from None
     rows: list[tuple[int, list[str]]] = []

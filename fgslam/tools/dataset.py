@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.ndimage
 import soundfile as sf
 import tomli_w
 
@@ -255,6 +256,11 @@ _TOP_KEYS = {"format", "version", "name", "dimension", "speed_of_sound_mps", "au
              "speakers", "start", "odometry"}
 
 
+def is_safe_name(name: str) -> bool:
+    """True when ``name`` can name a results folder: no path separators, no '..', no outer blanks."""
+    return not any(bad in name for bad in ("/", "\\", "..")) and name.strip() == name
+
+
 def load_dataset(root: str | Path) -> Dataset:
     """Load and validate the dataset folder ``root``.
 
@@ -289,8 +295,12 @@ def load_dataset(root: str | Path) -> Dataset:
     dimension = k.get("dimension", int)
     if dimension not in (2, 3):
         raise DatasetError(f"{TOML_NAME}: key 'dimension' = {dimension}, expected 2 or 3")
+    name = k.get("name", str, default=root.resolve().name)
+    if not name or not is_safe_name(name):
+        raise DatasetError(f"{TOML_NAME}: key 'name' = {name!r}, expected a name without '/', '\\', '..' "
+                           "or outer blanks (it names result folders)")
     ds = Dataset(
-        name=k.get("name", str, default=root.name),
+        name=name,
         dimension=dimension,
         speakers=[],
         speed_of_sound_mps=k.positive("speed_of_sound_mps", default=DEFAULT_SPEED_OF_SOUND_MPS),
@@ -329,7 +339,7 @@ def load_dataset(root: str | Path) -> Dataset:
     axes = AXES[:dimension]
     forbid_z = {"z_m": "the dataset is 2D (dimension = 2)"} if dimension == 2 else None
     if (root / ARRIVALS).is_file():
-        ds.arrivals = _load_arrivals(root / ARRIVALS, ARRIVALS, ids, with_snr=True)
+        ds.arrivals = _load_arrivals(root / ARRIVALS, ARRIVALS, ids, with_snr=True, emission=ds.emission)
     if (root / TDOA).is_file():
         ds.tdoa = _load_tdoa(root / TDOA, ids)
     if (root / ODOMETRY).is_file():
@@ -339,7 +349,8 @@ def load_dataset(root: str | Path) -> Dataset:
     if (root / GT_SPEAKERS).is_file():
         ds.truth.speakers = _load_gt_speakers(root / GT_SPEAKERS, ids, axes, forbid_z)
     if (root / GT_ARRIVALS).is_file():
-        ds.truth.arrivals = _load_arrivals(root / GT_ARRIVALS, GT_ARRIVALS, ids, with_snr=False)
+        ds.truth.arrivals = _load_arrivals(root / GT_ARRIVALS, GT_ARRIVALS, ids, with_snr=False,
+                                           emission=ds.emission)
 
     if ds.audio is None and ds.arrivals is None and ds.tdoa is None:
         raise DatasetError(f"{root}: no measurements, expected an audio file ([audio] in {TOML_NAME}), "
@@ -443,7 +454,8 @@ def _speaker_indices(table: Table, col: str, ids: list[str]) -> np.ndarray:
     return out
 
 
-def _load_arrivals(path: Path, name: str, ids: list[str], with_snr: bool) -> Arrivals:
+def _load_arrivals(path: Path, name: str, ids: list[str], with_snr: bool,
+                   emission: Emission | None = None) -> Arrivals:
     kinds = {"round": INT, "speaker": STR, "t_s": FLOAT}
     if with_snr:
         kinds["snr_db"] = FLOAT
@@ -457,9 +469,34 @@ def _load_arrivals(path: Path, name: str, ids: list[str], with_snr: bool) -> Arr
         r = order[dup[0] + 1]
         raise t.fail(r, f"round {rnd[r]} speaker '{ids[spk[r]]}' appears twice, expected one arrival "
                      "per round and speaker")
+    if emission is not None:
+        _check_schedule(t, rnd, t.columns["t_s"], order, emission.period_s)
     return Arrivals(round=rnd[order], speaker=spk[order], t_s=t.columns["t_s"][order],
                     snr_db=t.columns["snr_db"][order] if "snr_db" in t.columns else None,
                     extra={c: v[order] for c, v in t.extra.items()})
+
+
+#: arrivals compared with their neighbours in round order: drift over this many rows is negligible
+SCHEDULE_WINDOW = 101
+
+
+def _check_schedule(t: Table, rnd: np.ndarray, t_s: np.ndarray, order: np.ndarray, period_s: float) -> None:
+    """Refuse an arrival whose time does not fit its round number.
+
+    ``t_s - round * period_s`` is the round's emission offset plus the flight
+    time; it changes slowly (clock drift, motion). A row more than half a period
+    from the median of its neighbours in round order has a wrong round or time.
+    """
+    e = (t_s - rnd * period_s)[order]
+    if len(e) < 3:
+        return
+    local = scipy.ndimage.median_filter(e, size=min(SCHEDULE_WINDOW, len(e) - 1 | 1), mode="mirror")
+    bad = np.nonzero(np.abs(e - local) > period_s / 2)[0]
+    if len(bad):
+        r = order[bad[0]]
+        expected = rnd[r] * period_s + local[bad[0]]
+        raise t.fail(r, f"round {rnd[r]} at t_s = {float(t_s[r])!r} does not fit the emission schedule "
+                     f"(period_s = {period_s:g}: expected about {expected:.3f} s from the neighbouring rounds)")
 
 
 def _check_time(t: Table, strict: bool) -> None:

@@ -82,7 +82,6 @@ def _get(d: dict, *path, default=None):
 def headline(rec: RunRecord) -> dict[str, float | None]:
     """The numbers of the metrics table, straight from ``metrics.json``."""
     m = rec.metrics
-    upd = _get(m, "info", UPDATE_TIMES_KEY)
     summary = _get(m, "info", "update_ms") or {}
     runtime = m.get("runtime_s", {})
     total = runtime.get("total") if isinstance(runtime, dict) else runtime
@@ -94,8 +93,8 @@ def headline(rec: RunRecord) -> dict[str, float | None]:
         "rmse_m": _get(m, "trajectory", "rmse_m"),
         "rmse_aligned_m": _get(m, "trajectory_aligned", "rmse_m"),
         "runtime_s": total,
-        "update_median_ms": summary.get("median", float(np.median(upd)) * 1e3 if upd else None),
-        "update_p95_ms": summary.get("p95", float(np.percentile(upd, 95)) * 1e3 if upd else None),
+        "update_median_ms": summary.get("median"),
+        "update_p95_ms": summary.get("p95"),
     }
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fgslam.core.metrics import trajectory_errors
+from fgslam.core.metrics import speaker_errors, trajectory_errors
 from fgslam.estimate import Estimate
 from fgslam.tools.atomic import write_text
 from fgslam.tools.csvtable import write_table
@@ -42,13 +42,16 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def compute_metrics(ds: Dataset, est: Estimate, mask: np.ndarray | None = None) -> dict:
-    """Errors of ``est`` against the dataset's ground truth (empty when there is none)."""
-    if ds.truth.trajectory is None:
-        return {}
+    """Errors of ``est`` against the dataset's ground truth: trajectory and/or speakers, where truth exists."""
+    out: dict = {}
+    alignment = None
     truth = ds.truth.trajectory
-    return trajectory_errors(est.t_s, est.position_m, truth.t_s, truth.position_m,
-                             est.speakers, ds.truth.speakers, mask=mask,
-                             known={s.id for s in ds.speakers if s.position is not None})
+    if truth is not None and len(est.t_s):
+        out, alignment = trajectory_errors(est.t_s, est.position_m, truth.t_s, truth.position_m, mask=mask)
+    if ds.truth.speakers and est.speakers:
+        out.update(speaker_errors(est.speakers, ds.truth.speakers,
+                                  known={s.id for s in ds.speakers if s.position is not None}, alignment=alignment))
+    return out
 
 
 def scoring_mask(ds: Dataset, t_s: np.ndarray) -> np.ndarray | None:
@@ -85,6 +88,8 @@ def write_results(out: str | Path, ds: Dataset, est: Estimate, config_toml: str,
             sig = np.array([est.speaker_sigma_m[s] for s in ids])
             cols.update({f"sigma_{a}": sig[:, i] for i, a in enumerate(AXES[:ds.dimension])})
         write_table(out / SPEAKERS, cols)
+    elif (out / SPEAKERS).exists():
+        (out / SPEAKERS).unlink()  # an earlier run's map must not pass for this one's
     metrics = compute_metrics(ds, est, metrics_mask)
     metrics["runtime_s"] = runtime_s
     metrics["info"] = est.info
