@@ -215,3 +215,15 @@ def test_fgslam_run_writes_results(tmp_path, capsys):
     assert main(["-q", "run", str(tmp_path / "ds"), "--out", str(out), "--set", "graph.range_sigma_m=-2"]) == 2
     err = capsys.readouterr().err
     assert "range_sigma_m" in err and len(err.strip().splitlines()) == 1
+
+
+def test_odometry_that_does_not_cover_the_rounds_is_refused():
+    """Odometry clamped at its last row would stop the receiver: refuse it with the way out."""
+    ds, _ = make_dataset(SyntheticConfig(seed=4, duration_s=12.0))
+    odo = ds.odometry
+    short = type(odo)(t_s=odo.t_s[:3], position_m=odo.position_m[:3],
+                      yaw_rad=None if odo.yaw_rad is None else odo.yaw_rad[:3])
+    ds.odometry = short
+    with pytest.raises(SolverError, match=r"odometry.csv: covers .* use_odometry=false"):
+        build_rounds(ds)
+    assert build_rounds(ds, use_odometry=False).odo_position_m is None

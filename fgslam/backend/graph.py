@@ -393,7 +393,9 @@ class Problem:
                 f"with known positions, and {int(self.known.sum())} are known (expected at least {need} in "
                 f"{self.d}D); add odometry.csv or known speaker positions")
         if not self.active.any() or self.known.sum() + (self.active & ~self.known).sum() < 2:
-            raise SolverError(f"dataset '{self.ds.name}': fewer than 2 speakers with usable arrivals")
+            raise SolverError(f"dataset '{self.ds.name}': fewer than 2 speakers with usable arrivals (a speaker "
+                              f"needs [graph] min_speaker_arrivals = {self.cfg.min_speaker_arrivals} arrivals, or "
+                              "a known position)")
 
 
 def _robust(cfg: GraphConfig, base):

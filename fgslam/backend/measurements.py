@@ -81,6 +81,19 @@ def interpolate_odometry(ds: Dataset, t_s: np.ndarray) -> tuple[np.ndarray, np.n
     return pos, yaw
 
 
+#: odometry may start or end this much inside the span of the rounds (s) before it is refused
+ODOMETRY_SLACK_S = 1.0
+
+
+def _check_coverage(ds: Dataset, t_pose: np.ndarray) -> None:
+    """Refuse odometry that does not cover the rounds: clamped at its ends it would stop the receiver."""
+    odo = ds.odometry
+    if len(odo) < 2 or odo.t_s[0] > t_pose[0] + ODOMETRY_SLACK_S or odo.t_s[-1] < t_pose[-1] - ODOMETRY_SLACK_S:
+        raise SolverError(f"odometry.csv: covers {odo.t_s[0]:.2f}..{odo.t_s[-1]:.2f} s in {len(odo)} row(s), but "
+                          f"the rounds span {t_pose[0]:.2f}..{t_pose[-1]:.2f} s; expected odometry over the "
+                          "recording (or run without it: --set graph.use_odometry=false)")
+
+
 def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:
     """The backend measurements of ``ds`` (its ``arrivals`` must be present).
 
@@ -106,7 +119,8 @@ def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:
     d = ds.dimension
     offset = np.zeros((len(arr), d))
     odo_pos = odo_yaw = None
-    if use_odometry and ds.odometry is not None and len(ds.odometry) >= 2:
+    if use_odometry and ds.odometry is not None:
+        _check_coverage(ds, t_pose)
         odo_pos, odo_yaw = interpolate_odometry(ds, t_pose)
         p_arr, _ = interpolate_odometry(ds, arr.t_s)
         rot = rotation(odo_yaw[round_idx], d)
