@@ -224,6 +224,6 @@ def test_odometry_that_does_not_cover_the_rounds_is_refused():
     short = type(odo)(t_s=odo.t_s[:3], position_m=odo.position_m[:3],
                       yaw_rad=None if odo.yaw_rad is None else odo.yaw_rad[:3])
     ds.odometry = short
-    with pytest.raises(SolverError, match=r"odometry.csv: covers .* use_odometry=false"):
+    with pytest.raises(SolverError, match=r"odometry.csv: covers .* graph.use_odometry=false"):
         build_rounds(ds)
     assert build_rounds(ds, use_odometry=False).odo_position_m is None
