@@ -25,7 +25,8 @@ from gtsam.symbol_shorthand import B, L, V, X
 
 from fgslam.backend.graph import point_prior
 from fgslam.backend.tdoa_factor import IntervalMeasurements, hermite_coefficients, interval_factor
-from fgslam.backend.tdoa_init import initial_speakers, initial_track, refine_position, search_start
+from fgslam.backend.tdoa_init import (initial_speakers, initial_track, range_diff_residuals, refine_position,
+                                     search_start)
 from fgslam.errors import SolverError
 from fgslam.estimate import Estimate
 from fgslam.tools.dataset import Dataset
@@ -533,9 +534,7 @@ def residuals(values: gtsam.Values, prob: _Problem, d: int, sel: np.ndarray | No
 
 def residuals_at(p: np.ndarray, prob: _Problem, sel: np.ndarray) -> np.ndarray:
     """Residuals (m,) of the measurements ``sel`` at one static position p (d,), biases left out."""
-    s = prob.anchors_m
-    a, b = prob.a[sel], prob.b[sel]
-    return np.linalg.norm(p - s[b], axis=1) - np.linalg.norm(p - s[a], axis=1) - prob.m[sel]
+    return range_diff_residuals(p, prob.anchors_m, prob.a[sel], prob.b[sel], prob.m[sel])
 
 
 def _adapt_sigma(prob: _Problem, cfg: PairwiseConfig, resid_m: np.ndarray) -> dict:

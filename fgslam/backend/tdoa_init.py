@@ -18,7 +18,7 @@ from fgslam.errors import SolverError
 log = logging.getLogger(__name__)
 
 
-def _residuals(p: np.ndarray, s: np.ndarray, a: np.ndarray, b: np.ndarray, m: np.ndarray) -> np.ndarray:
+def range_diff_residuals(p: np.ndarray, s: np.ndarray, a: np.ndarray, b: np.ndarray, m: np.ndarray) -> np.ndarray:
     """Range-difference residuals ``|p - s_b| - |p - s_a| - m`` for positions p (..., n, 3)."""
     vb, va = p - s[b], p - s[a]
     return np.sqrt(np.sum(vb * vb, axis=-1)) - np.sqrt(np.sum(va * va, axis=-1)) - m
@@ -42,11 +42,11 @@ def search_start(s: np.ndarray, a: np.ndarray, b: np.ndarray, m: np.ndarray, sig
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, s.shape[1])
     cost = np.zeros(len(grid))
     for chunk in np.array_split(np.arange(len(m)), max(1, len(m) // 64)):
-        e = _residuals(grid[:, None, :], s, a[chunk], b[chunk], m[chunk]) / sigma_m
+        e = range_diff_residuals(grid[:, None, :], s, a[chunk], b[chunk], m[chunk]) / sigma_m
         cost += np.sum(np.log1p((e / loss_scale) ** 2), axis=1)
     p = grid[np.argmin(cost)]
     p = np.clip(refine_position(p, s, a, b, m, sigma_m, loss, loss_scale, iterations=10), lo, hi)
-    return p, float(np.mean(np.abs(_residuals(p, s, a, b, m)) < 2 * sigma_m))
+    return p, float(np.mean(np.abs(range_diff_residuals(p, s, a, b, m)) < 2 * sigma_m))
 
 
 def refine_position(p: np.ndarray, s: np.ndarray, a: np.ndarray, b: np.ndarray, m: np.ndarray,
