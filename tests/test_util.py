@@ -9,6 +9,8 @@ Tolerances (physical units):
   unknown on 0425-traj2, RMSE <= 0.40 m (measured 0.29 m) and every mapped anchor within 2.5 m
   horizontally-and-vertically (measured up to 1.9 m: the flights are nearly level, so anchor
   heights are weakly observable; the 0.3 m target is not met).
+  With the downward laser range (``height_file = "tof.csv"``, its offset estimated): RMSE <= 0.20 m
+  on every flight (measured 0.117-0.188 m).
   These are regression bounds; the targets are measured by experiments/bench/util.py.
 """
 
@@ -27,7 +29,7 @@ from fgslam.tools.csvtable import FLOAT, STR, read_table
 from fgslam.tools.dataset import load_dataset
 from fgslam.tools.results import compute_metrics
 from fgslam.tools.results import scoring_mask
-from fgslam.tools.util_import import IMU_FILE, TAG_LEVER_ARM_M, import_util
+from fgslam.tools.util_import import IMU_FILE, TAG_LEVER_ARM_M, TOF_FILE, import_util
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "util-uwb-tdoa"
 FLIGHTS = ("0425-traj1", "0425-traj2", "0425-traj13", "0425-traj14")
@@ -35,6 +37,7 @@ REAL_RMSE_TOL_M = 0.30
 REAL_MAP_RMSE_TOL_M = 0.40
 REAL_MAP_ANCHOR_TOL_M = 2.5
 REAL_ISAM2_RMSE_TOL_M = 0.25
+REAL_TOF_RMSE_TOL_M = 0.20
 
 HEADER = ("t_tdoa,idA,idB,tdoa_meas,t_acc,acc_x,acc_y,acc_z,t_gyro,gyro_x,gyro_y,gyro_z,t_tof,tof,t_flow,"
           "deltaX,deltaY,t_baro,baro,t_pose,pose_x,pose_y,pose_z,pose_qx,pose_qy,pose_qz,pose_qw")
@@ -64,6 +67,7 @@ def _write_flight(path: Path, n_tdoa: int = 40, n_pose: int = 25, n_imu: int = 3
     cols["t_acc"][:n_imu], cols["t_gyro"][:n_imu] = ti, ti + 0.001
     for c in ("acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z"):
         cols[c][:n_imu] = rng.normal(0, 1, n_imu)
+    cols["t_tof"][:n_imu], cols["tof"][:n_imu] = ti + 0.002, rng.uniform(0, 2, n_imu)
     lines = [HEADER] + [",".join("nan" if np.isnan(cols[h][r]) else f"{cols[h][r]:.6f}" for h in cols)
                         for r in range(n)]
     path.write_text("\n".join(lines) + "\n")
@@ -110,6 +114,10 @@ def test_import_writes_a_valid_dataset(util_files, tmp_path):
     np.testing.assert_allclose(imu["x"][acc], np.round(cols["acc_x"][:30], 6) * 9.80665, atol=1e-9)
     np.testing.assert_allclose(imu["z"][gyro], np.deg2rad(np.round(cols["gyro_z"][:30], 6)), atol=1e-9)
     assert np.all(np.diff(imu["t_s"]) >= 0)
+    # the downward laser range (ToF) in its extra file, m
+    tof = read_table(out / TOF_FILE, TOF_FILE, {"t_s": FLOAT, "range_m": FLOAT}, ["t_s", "range_m"]).columns
+    np.testing.assert_allclose(tof["range_m"], np.round(cols["tof"][:30], 6), atol=1e-9)
+    assert ds.extra["source"]["tof_file"] == TOF_FILE
 
 
 def _expect_error(csv, npz, tmp_path, match):
@@ -181,6 +189,16 @@ def test_real_flight_batch(flight, tmp_path):
     metrics = compute_metrics(ds, est, mask)
     assert metrics["trajectory"]["n"] > 200
     assert metrics["trajectory"]["rmse_m"] <= REAL_RMSE_TOL_M
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flight", FLIGHTS)
+def test_real_flight_with_tof_heights(flight, tmp_path):
+    ds = load_dataset(_real(flight, tmp_path).root)
+    est = solve_pairwise(ds, PairwiseConfig(height_file=TOF_FILE))
+    metrics = compute_metrics(ds, est, scoring_mask(ds, est.t_s))
+    assert metrics["trajectory"]["rmse_m"] <= REAL_TOF_RMSE_TOL_M
+    assert est.info["n_heights"] > 500 and 0.0 < est.info["height_offset_m"] < 0.4
 
 
 @pytest.mark.slow

@@ -1,9 +1,10 @@
 """Benchmark: the pairwise (TDOA) solver on the four real UTIL UWB flights.
 
-Per flight: batch, iSAM2, and mapping with anchors A4..A7 unknown (batch). Scored
-on the flight part (true tag height > 0.3 m); the solver sees only the anchors
-and the measurements. Prints RMSE, median, 95th percentile, anchor error and
-solve time.
+Per flight: batch, iSAM2, and mapping with anchors A4..A7 unknown (batch), each
+from the range differences alone and again with the downward laser range
+(``+tof``: ``height_file = "tof.csv"``, its offset estimated). Scored on the
+flight part (true tag height > 0.3 m); the solver sees only the anchors and the
+measurements. Prints RMSE, median, 95th percentile, anchor error and solve time.
 
     python experiments/bench/util.py [--quick] [--factors] [--data DIR]
 
@@ -26,7 +27,7 @@ from fgslam.backend.pairwise import PairwiseConfig, solve_pairwise
 from fgslam.tools.dataset import load_dataset
 from fgslam.tools.results import compute_metrics
 from fgslam.tools.results import scoring_mask
-from fgslam.tools.util_import import import_util
+from fgslam.tools.util_import import TOF_FILE, import_util
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "util-uwb-tdoa"
 FLIGHTS = ("0425-traj1", "0425-traj2", "0425-traj13", "0425-traj14")
@@ -34,6 +35,7 @@ UNKNOWN = (4, 5, 6, 7)
 
 
 def run_case(ds, solver: str, cfg: PairwiseConfig) -> dict:
+    """Solve one flight and score it (flight part): rmse, median, p95, worst mapped anchor, solve time."""
     est = solve_pairwise(ds, cfg, solver=solver)
     met = compute_metrics(ds, est, scoring_mask(ds, est.t_s))
     row = {"rmse": met["trajectory"]["rmse_m"], "median": met["trajectory"]["median_m"],
@@ -142,37 +144,39 @@ def main(argv: list[str] | None = None) -> int:
         print(f"UTIL flights not found at {args.data}", file=sys.stderr)
         return 2
     flights = FLIGHTS[1:2] if args.quick else FLIGHTS
-    cases = [("batch", "batch", ()), ("isam2", "isam2", ()), ("map4", "batch", UNKNOWN)]
+    tof = {"height_file": TOF_FILE}
+    cases = [("batch", "batch", (), {}), ("isam2", "isam2", (), {}), ("map4", "batch", UNKNOWN, {}),
+             ("batch+tof", "batch", (), tof), ("isam2+tof", "isam2", (), tof), ("map4+tof", "batch", UNKNOWN, tof)]
     if args.quick:
-        cases = cases[:1]
+        cases = [cases[0], cases[3]]
     cfg = PairwiseConfig()
-    print(f"{'flight':<12} {'case':<6} {'rmse_m':>7} {'median_m':>8} {'p95_m':>6} {'anchor_m':>8} "
+    print(f"{'flight':<12} {'case':<9} {'rmse_m':>7} {'median_m':>8} {'p95_m':>6} {'anchor_m':>8} "
           f"{'solve_s':>7} {'online_rmse_m':>13}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for flight in flights:
-            for name, solver, unknown in cases:
+            for name, solver, unknown, extra in cases:
                 out = Path(tmp) / f"{flight}-{len(unknown)}"
                 if not out.exists():
                     import_util(args.data / f"{flight}.csv", args.data / "anchors_0425.npz", out,
                                 unknown_anchors=unknown)
                 ds = load_dataset(out)
                 t0 = time.perf_counter()
-                row = run_case(ds, solver, cfg)
+                row = run_case(ds, solver, PairwiseConfig(**extra))
                 row["wall"] = time.perf_counter() - t0
                 rows.append((flight, name, row))
                 online = f"{row['online_rmse']:13.3f}" if "online_rmse" in row else f"{'':>13}"
                 anchor = f"{row['anchor']:8.3f}" if np.isfinite(row["anchor"]) else f"{'-':>8}"
-                print(f"{flight:<12} {name:<6} {row['rmse']:7.3f} {row['median']:8.3f} {row['p95']:6.3f} "
+                print(f"{flight:<12} {name:<9} {row['rmse']:7.3f} {row['median']:8.3f} {row['p95']:6.3f} "
                       f"{anchor} {row['time']:7.2f} {online}", flush=True)
         if args.factors:
             out = Path(tmp) / "factors"
             import_util(args.data / "0425-traj2.csv", args.data / "anchors_0425.npz", out)
             print("\nfactor designs, 0425-traj2, one Gauss-Newton iteration:")
             factor_timing(load_dataset(out), cfg)
-    for name, _, _ in cases:
+    for name, _, _, _ in cases:
         r = [row for _, n, row in rows if n == name]
-        print(f"{'all':<12} {name:<6} max rmse {max(x['rmse'] for x in r):.3f}, "
+        print(f"{'all':<12} {name:<9} max rmse {max(x['rmse'] for x in r):.3f}, "
               f"mean rmse {np.mean([x['rmse'] for x in r]):.3f}, total solve {sum(x['time'] for x in r):.1f} s")
     return 0
 

@@ -7,7 +7,9 @@ position ``X(k)`` and velocity ``V(k)``, at knots every ``1 / knot_rate_hz``;
 interpolation of the two knots around t; the measurements of one knot interval
 form one stacked factor (:mod:`fgslam.backend.tdoa_factor`), robust per
 measurement. Optional constant biases ``B(i)`` (per pair or per speaker) and
-unknown speakers ``L(j)`` are further variables. Nothing but the measurements and the known
+unknown speakers ``L(j)`` are further variables; an optional downward range
+(``height_file``, e.g. a laser altimeter) adds ``z(t) = range + c`` with one
+offset variable ``H(0) = c``. Nothing but the measurements and the known
 speaker positions enters: the start is found by a coarse search
 (:mod:`fgslam.backend.tdoa_init`).
 """
@@ -16,19 +18,21 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, L, V, X
+from gtsam.symbol_shorthand import B, H, L, V, X
 
 from fgslam.backend.graph import point_prior
-from fgslam.backend.tdoa_factor import IntervalMeasurements, hermite_coefficients, interval_factor
+from fgslam.backend.tdoa_factor import (IntervalMeasurements, box_factor, height_factor, hermite_coefficients,
+                                       interval_factor)
 from fgslam.backend.tdoa_init import (initial_speakers, initial_track, range_diff_residuals, refine_position,
                                      search_start)
 from fgslam.errors import SolverError
 from fgslam.estimate import Estimate
+from fgslam.tools.csvtable import FLOAT, read_table
 from fgslam.tools.dataset import Dataset
 
 log = logging.getLogger(__name__)
@@ -57,6 +61,7 @@ class PairwiseConfig:
     adapt_window_s: float = 1.0            # window of that re-weighting, s
     sigma_max_m: float = 1.0               # largest re-weighted sigma, m
     box_margin_m: float = 0.5              # receiver within the known speakers' box grown by this; < 0: off
+    speaker_box_margin_m: float = -1.0     # unknown speakers within the known speakers' box grown by this; < 0: off
     gate_margin_m: float = 0.5             # drop |m| > |s_a - s_b| + margin (impossible for known speakers)
     start_window_s: float = 0.5            # window of one static start fix, s
     start_search_s: float = 6.0            # span searched for the start fix, s
@@ -69,6 +74,10 @@ class PairwiseConfig:
     isam2_relinearize_threshold: float = 0.01
     isam2_bootstrap_s: float = 3.0         # batch-solve this first span, then update iSAM2 knot by knot
     marginals: bool = True                 # marginal sigma of estimated speakers
+    height_file: str = ""                  # optional downward range file in the dataset (t_s, range_m); "": none
+    height_sigma_m: float = 0.03           # sigma of one downward range sample, m
+    height_offset_m: float = 0.0           # prior on c in z = range + c (floor + receiver above the sensor), m
+    height_offset_sigma_m: float = 10.0    # its sigma (large: c estimated from the range differences), m
 
 
 # --------------------------------------------------------------------------- problem setup
@@ -93,6 +102,9 @@ class _Problem:
     box: tuple | None             # soft bounds (lo, hi, sigma) on knot positions
     n_gated: int
     bias_shift: np.ndarray | None = None  # (n_bias, d) shift directions of the biases, see _no_shift_factor
+    height_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))     # (h,) downward range samples
+    height_m: np.ndarray = field(default_factory=lambda: np.zeros(0))       # (h,) their ranges, m
+    height_interval: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def keep(self, sel: np.ndarray) -> None:
         """Drop the measurements where ``sel`` (n,) is False."""
@@ -164,10 +176,33 @@ def _problem(ds: Dataset, cfg: PairwiseConfig) -> _Problem:
         bias, sign, names = np.column_stack([none, none]), np.zeros((len(t), 2)), []
     else:
         raise SolverError(f"[pairwise] bias = '{cfg.bias}', expected 'none', 'pair' or 'speaker'")
-    return _Problem(knot_t_s=knot_t, t_s=t, a=a, b=b, m=m, sigma_m=sigma, interval=interval,
+    prob = _Problem(knot_t_s=knot_t, t_s=t, a=a, b=b, m=m, sigma_m=sigma, interval=interval,
                     pair_id=pair_id.astype(np.int64), bias=bias.astype(np.int64), bias_sign=sign, bias_names=names,
                     anchors_m=anchors, estimated=estimated, known=known, n_gated=int((~keep).sum()),
                     box=_box(anchors[known], cfg))
+    if cfg.height_file:
+        h_t, h_m = _read_heights(ds, cfg)
+        inside = (h_t >= knot_t[0]) & (h_t <= knot_t[-1])
+        prob.height_t_s, prob.height_m = h_t[inside], h_m[inside]
+        prob.height_interval = np.clip(np.floor((prob.height_t_s - t[0]) / dt).astype(np.int64), 0, n_knots - 2)
+    return prob
+
+
+def _read_heights(ds: Dataset, cfg: PairwiseConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Times (h,) s and ranges (h,) m of the downward range file ``height_file`` in the dataset folder."""
+    if ds.dimension != 3:
+        raise SolverError(f"[pairwise] height_file = '{cfg.height_file}' needs a 3D dataset, got {ds.dimension}D")
+    if cfg.height_sigma_m <= 0 or cfg.height_offset_sigma_m <= 0:
+        raise SolverError("[pairwise] height_sigma_m and height_offset_sigma_m must be positive")
+    path = None if ds.root is None else ds.root / cfg.height_file
+    if path is None or not path.is_file():
+        raise SolverError(f"[pairwise] height_file = '{cfg.height_file}': not found in the dataset folder "
+                          f"{ds.root}, expected a CSV with columns t_s, range_m")
+    table = read_table(path, cfg.height_file, {"t_s": FLOAT, "range_m": FLOAT}, ["t_s", "range_m"])
+    if len(table.columns["t_s"]) == 0:
+        raise SolverError(f"{cfg.height_file}: no rows, expected downward range samples t_s, range_m")
+    order = np.argsort(table.columns["t_s"], kind="stable")
+    return table.columns["t_s"][order], table.columns["range_m"][order]
 
 
 def _box(known_m: np.ndarray, cfg: PairwiseConfig) -> tuple | None:
@@ -208,6 +243,14 @@ def _span_graph(ds: Dataset, prob: _Problem, cfg: PairwiseConfig, lo: int, hi: i
             block = IntervalMeasurements(block.k, block.coef[sel], block.a[sel], block.b[sel], block.m[sel],
                                          block.inv_sigma[sel], block.bias[sel], block.bias_sign[sel])
         graph.add(interval_factor(block, prob.anchors_m, estimated, cfg.loss, cfg.loss_scale, prob.box))
+    # downward range samples: z(t) = range + c, robust per sample (the floor may have obstacles)
+    starts = np.searchsorted(prob.height_interval, np.arange(lo, hi + 1))
+    for k in range(lo, hi):
+        sl = slice(starts[k - lo], starts[k - lo + 1])
+        if sl.stop > sl.start:
+            coef = hermite_coefficients(prob.height_t_s[sl] - prob.knot_t_s[k], prob.dt_s)
+            graph.add(height_factor(k, coef, prob.height_m[sl], 1.0 / cfg.height_sigma_m, H(0), cfg.loss,
+                                    cfg.loss_scale))
     return graph
 
 
@@ -226,12 +269,20 @@ def _global_priors(ds: Dataset, prob: _Problem, cfg: PairwiseConfig, pairs: np.n
         spk = ds.speakers[j]
         if spk.position is not None:
             graph.add(point_prior(L(int(j)), spk.position, spk.position_sigma_m))
+        elif cfg.speaker_box_margin_m >= 0:
+            # a speaker of the same installation: within the known speakers' box (weak, soft)
+            known_m = prob.anchors_m[prob.known]
+            graph.add(box_factor(L(int(j)), known_m.min(axis=0) - cfg.speaker_box_margin_m,
+                                 known_m.max(axis=0) + cfg.speaker_box_margin_m, 0.01))
     return graph
 
 
-def _first_state_priors(ds: Dataset, cfg: PairwiseConfig) -> gtsam.NonlinearFactorGraph:
+def _first_state_priors(ds: Dataset, cfg: PairwiseConfig, prob: _Problem | None = None) -> gtsam.NonlinearFactorGraph:
     graph = gtsam.NonlinearFactorGraph()
     graph.add(point_prior(V(0), np.zeros(ds.dimension), cfg.velocity_prior_sigma_mps))
+    if prob is not None and len(prob.height_m):
+        graph.add(gtsam.PriorFactorDouble(H(0), cfg.height_offset_m,
+                                          gtsam.noiseModel.Isotropic.Sigma(1, cfg.height_offset_sigma_m)))
     if ds.start is not None:
         graph.add(point_prior(X(0), ds.start.position, max(ds.start.sigma_m, 1e-3)))
     return graph
@@ -255,7 +306,8 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, cfg: PairwiseCo
     :class:`gtsam.CustomFactor` s in the graph, gtsam's optimiser spends ~3x
     longer per iteration (measured: 250 ms against 75 ms on a 45 s flight).
     """
-    dims = {int(k): 1 if gtsam.Symbol(k).chr() == ord("b") else len(values.atVector(k)) for k in values.keys()}
+    scalar = (ord("b"), ord("h"))
+    dims = {int(k): 1 if gtsam.Symbol(k).chr() in scalar else len(values.atVector(k)) for k in values.keys()}
     err = graph.error(values)
     lam, its = 1e-4, 0
     try:
@@ -299,6 +351,11 @@ def _initial_values(ds: Dataset, prob: _Problem, cfg: PairwiseConfig, lo: int, h
     for i, k in enumerate(range(lo, hi + 1)):
         values.insert(X(k), pos[i])
         values.insert(V(k), vel[i])
+    if len(prob.height_m):
+        # the offset c of z = range + c: the median over the initial track (robust to its junk spans)
+        sel = (prob.height_interval >= lo) & (prob.height_interval < max(hi, lo + 1))
+        z = track_at(values, prob, prob.height_t_s[sel], ds.dimension)[:, -1] if sel.any() else np.zeros(1)
+        values.insert(H(0), float(np.median(z - (prob.height_m[sel] if sel.any() else 0.0))))
     return values
 
 
@@ -407,7 +464,7 @@ def _solve_batch(ds: Dataset, prob: _Problem, cfg: PairwiseConfig,
         # 4. mapping: smooth the track on known-speaker pairs, then place the unknown speakers
         pairs, _ = _used(prob, 0, n, with_unknown=False)
         graph = _span_graph(ds, prob, cfg, 0, n, with_unknown=False)
-        graph.push_back(_first_state_priors(ds, cfg))
+        graph.push_back(_first_state_priors(ds, cfg, prob))
         graph.push_back(_global_priors(ds, prob, cfg, pairs, np.zeros(0, np.int64), values))
         values, its = _lm(graph, values, cfg)
         info["iterations_known_only"] = its
@@ -459,7 +516,7 @@ def _solve_graph(ds: Dataset, prob: _Problem, cfg: PairwiseConfig, pairs: np.nda
                  values: gtsam.Values | None) -> gtsam.NonlinearFactorGraph:
     """The whole graph: motion, measurements, first-state, bias and speaker priors (initial values into values)."""
     graph = _span_graph(ds, prob, cfg, 0, len(prob.knot_t_s) - 1, with_unknown=True)
-    graph.push_back(_first_state_priors(ds, cfg))
+    graph.push_back(_first_state_priors(ds, cfg, prob))
     graph.push_back(_global_priors(ds, prob, cfg, pairs, spk, values))
     if prob.bias_shift is not None:
         graph.add(_no_shift_factor(pairs, prob.bias_shift))
@@ -563,6 +620,8 @@ def _keep_states(values: gtsam.Values, n: int, d: int) -> gtsam.Values:
     for k in range(n + 1):
         out.insert(X(k), pos[k])
         out.insert(V(k), vel[k])
+    if values.exists(H(0)):
+        out.insert(H(0), values.atDouble(H(0)))
     return out
 
 
@@ -587,7 +646,7 @@ def _solve_isam2(ds: Dataset, prob: _Problem, cfg: PairwiseConfig,
     values = _initial_values(ds, prob, cfg, 0, n_boot, start)
     pairs, _ = _used(prob, 0, n_boot, with_unknown=True)
     graph = _span_graph(ds, prob, cfg, 0, n_boot, with_unknown=True)
-    graph.push_back(_first_state_priors(ds, cfg))
+    graph.push_back(_first_state_priors(ds, cfg, prob))
     graph.push_back(_global_priors(ds, prob, cfg, pairs, np.zeros(0, np.int64), values))
     values, its = _lm(graph, values, cfg)
     n_dropped = 0
@@ -599,7 +658,7 @@ def _solve_isam2(ds: Dataset, prob: _Problem, cfg: PairwiseConfig,
             n_dropped += int((~keep).sum())
             prob.keep(keep)
             graph = _span_graph(ds, prob, cfg, 0, n_boot, with_unknown=True)
-            graph.push_back(_first_state_priors(ds, cfg))
+            graph.push_back(_first_state_priors(ds, cfg, prob))
             graph.push_back(_global_priors(ds, prob, cfg, pairs, np.zeros(0, np.int64), None))
             values, more = _lm(graph, values, cfg)
             its += more
@@ -632,6 +691,10 @@ def _solve_isam2(ds: Dataset, prob: _Problem, cfg: PairwiseConfig,
                 if cfg.max_median_residual_m > 0 and np.median(np.abs(resid)) > cfg.max_median_residual_m:
                     n_dropped += int(here.sum())
                     prob.keep(~here)
+            # the downward range sets the new knot's height (one iSAM2 step does not recover a bad one)
+            here_h = prob.height_interval == k
+            if here_h.any():
+                pred[-1] = float(np.median(prob.height_m[here_h])) + isam.calculateEstimateDouble(H(0))
             new_values.insert(X(k + 1), pred)
             new_values.insert(V(k + 1), vel)
             new_graph.push_back(_span_graph(ds, prob, cfg, k, k + 1, with_unknown=True))
@@ -670,6 +733,9 @@ def _estimate(ds: Dataset, prob: _Problem, values: gtsam.Values, info: dict, cfg
             speakers[spk.id] = np.asarray(spk.position, dtype=np.float64)
             sigmas[spk.id] = np.zeros(d)  # given exactly
     info.pop("_sigma", None)
+    if values.exists(H(0)):
+        info["height_offset_m"] = values.atDouble(H(0))
+        info["n_heights"] = int(len(prob.height_m))
     info["bias_m"] = {name: values.atDouble(B(p)) for p, name in enumerate(prob.bias_names) if values.exists(B(p))}
     info.update(factor="stacked-interval-custom", n_measurements=int(len(ds.tdoa)), n_used=int(len(prob.t_s)),
                 n_gated=prob.n_gated, n_knots=int(len(prob.knot_t_s)), knot_rate_hz=1.0 / prob.dt_s)

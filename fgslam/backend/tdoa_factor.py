@@ -186,3 +186,60 @@ def interval_factor(meas: IntervalMeasurements, anchors_m: np.ndarray, unknown: 
         return out
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error)
+
+
+def height_factor(k: int, coef: np.ndarray, range_m: np.ndarray, inv_sigma: float, offset_key: int,
+                  loss: str, loss_scale: float) -> gtsam.CustomFactor:
+    """Downward range samples of one knot interval: ``z(t) = range + c``, one factor on
+    ``X(k), V(k), X(k+1), V(k+1)`` and the offset ``c`` (a double variable ``offset_key``).
+
+    ``z(t)`` is the WNOA (Hermite) interpolation of the knots' last coordinate;
+    ``c`` is the height of the floor plus that of the receiver above the range
+    sensor's zero. The robust loss is applied per sample, as in :func:`interval_factor`.
+
+    Parameters
+    ----------
+    k : int
+        First knot of the interval.
+    coef : ndarray, (n, 4)
+        Hermite weights of the samples' times (:func:`hermite_coefficients`).
+    range_m : ndarray, (n,)
+        Measured ranges to the floor, m.
+    inv_sigma : float
+        1 / sample sigma, 1/m.
+    """
+    n = len(range_m)
+    c0, c1, c2, c3 = (coef[:, i:i + 1].copy() for i in range(4))
+    keys = [X(k), V(k), X(k + 1), V(k + 1), offset_key]
+    rng = np.asarray(range_m, dtype=np.float64)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jac: list | None) -> np.ndarray:
+        z = (c0[:, 0] * values.atPoint3(X(k))[2] + c1[:, 0] * values.atPoint3(V(k))[2]
+             + c2[:, 0] * values.atPoint3(X(k + 1))[2] + c3[:, 0] * values.atPoint3(V(k + 1))[2])
+        psi, dpsi = robust_psi((z - rng - values.atDouble(offset_key)) * inv_sigma, loss, loss_scale)
+        if jac is not None:
+            g = (dpsi * inv_sigma)[:, None]
+            ez = np.zeros((n, 3))
+            ez[:, 2] = 1.0
+            for i, c in enumerate((c0, c1, c2, c3)):
+                jac[i] = g * c * ez
+            jac[4] = -g
+        return psi
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), keys, error)
+
+
+def box_factor(key: int, lo: np.ndarray, hi: np.ndarray, sigma_m: float) -> gtsam.CustomFactor:
+    """Soft bounds on the point ``key`` (d,): the excursion outside ``[lo, hi]`` divided by ``sigma_m``
+    (zero inside), one row per axis."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    at = "atPoint3" if len(lo) == 3 else "atPoint2"
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jac: list | None) -> np.ndarray:
+        p = getattr(values, at)(key)
+        below, above = p < lo, p > hi
+        if jac is not None:
+            jac[0] = np.diag((below | above) / sigma_m)
+        return (np.where(below, p - lo, 0.0) + np.where(above, p - hi, 0.0)) / sigma_m
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(lo)), [key], error)

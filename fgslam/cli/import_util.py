@@ -15,8 +15,9 @@ def add_parser(sub) -> None:
     u = kinds.add_parser("util", help="a UTIL UWB-TDOA flight (release CSV layout)",
                          description="Convert one UTIL flight CSV into a 3D dataset: tdoa.csv, the anchors as "
                                      "speakers A0..A7 with known positions, the tag position (Vicon pose with "
-                                     "the lever arm applied) as groundtruth/trajectory.csv, and the IMU streams "
-                                     "in the extra file imu.csv. See docs/util.md.")
+                                     "the lever arm applied) as groundtruth/trajectory.csv, the IMU streams "
+                                     "in the extra file imu.csv and the downward laser range in tof.csv. "
+                                     "See docs/util.md.")
     u.add_argument("flight", metavar="FLIGHT.csv", help="UTIL flight CSV")
     u.add_argument("--anchors", metavar="ANCHORS.npz", required=True,
                    help="anchor positions: .npz with 'an_pos' (K x 3, m), row i = anchor id i")

@@ -10,8 +10,8 @@ The flight CSV has one header row and independent streams side by side, each
 padded with ``nan`` after it ends:
 ``t_tdoa, idA, idB, tdoa_meas`` (s, -, -, m; ``tdoa_meas = |p - a_B| - |p - a_A|``),
 ``t_acc, acc_x..z`` (g), ``t_gyro, gyro_x..z`` (deg/s), ``t_pose, pose_x..z,
-pose_qx, pose_qy, pose_qz, pose_qw`` (Vicon body pose), and further streams
-(ToF, flow, baro) that are not imported. See ``docs/util.md``.
+pose_qx, pose_qy, pose_qz, pose_qw`` (Vicon body pose), ``t_tof, tof`` (m, downward
+laser range, kept in an extra file), and further streams (flow, baro) that are not imported. See ``docs/util.md``.
 """
 
 from __future__ import annotations
@@ -36,12 +36,15 @@ TAG_LEVER_ARM_M = (-0.01245, 0.00127, 0.0908)
 FLIGHT_MIN_HEIGHT_M = 0.3
 #: extra file holding the IMU streams (not part of the dataset format; the loader ignores it)
 IMU_FILE = "imu.csv"
+#: extra file holding the downward laser range (ToF) stream: ``t_s, range_m`` (the loader ignores it)
+TOF_FILE = "tof.csv"
 GRAVITY_MPS2 = 9.80665
 
 TDOA_COLS = ("t_tdoa", "idA", "idB", "tdoa_meas")
 POSE_COLS = ("t_pose", "pose_x", "pose_y", "pose_z", "pose_qx", "pose_qy", "pose_qz", "pose_qw")
 ACC_COLS = ("t_acc", "acc_x", "acc_y", "acc_z")
 GYRO_COLS = ("t_gyro", "gyro_x", "gyro_y", "gyro_z")
+TOF_COLS = ("t_tof", "tof")
 
 
 def anchor_id(index: int) -> str:
@@ -157,7 +160,7 @@ def tag_positions(pose: np.ndarray, lever_arm_m: np.ndarray) -> np.ndarray:
 
 def util_dataset(flight_csv: str | Path, anchors_npz: str | Path, unknown_anchors: tuple[int, ...] = (),
                  lever_arm_m: tuple[float, float, float] = TAG_LEVER_ARM_M,
-                 name: str | None = None) -> tuple[Dataset, np.ndarray | None]:
+                 name: str | None = None) -> tuple[Dataset, tuple | None, np.ndarray | None]:
     """Build the dataset of one UTIL flight.
 
     Parameters
@@ -180,6 +183,8 @@ def util_dataset(flight_csv: str | Path, anchors_npz: str | Path, unknown_anchor
         3D, ``tdoa`` filled (speakers ``"A0"``..), truth trajectory (tag) and anchors.
     imu : ndarray, (M, 5) object or None
         Rows ``t_s, sensor, x, y, z`` of the IMU streams (SI units), for :data:`IMU_FILE`.
+    tof : ndarray, (T, 2) or None
+        Rows ``t_s, range_m`` of the downward laser range, for :data:`TOF_FILE`.
     """
     flight_csv = Path(flight_csv)
     fname = flight_csv.name
@@ -225,7 +230,8 @@ def util_dataset(flight_csv: str | Path, anchors_npz: str | Path, unknown_anchor
         truth=GroundTruth(trajectory=truth_track, speakers={anchor_id(i): anchors[i].copy()
                                                             for i in range(n_anchors)}),
         extra={"source": {"kind": "util-uwb-tdoa", "flight": fname, "tag_lever_arm_m": list(map(float, lever_arm_m)),
-                          "unknown_anchors": sorted(unknown), "imu_file": IMU_FILE},
+                          "unknown_anchors": sorted(unknown), "imu_file": IMU_FILE,
+                          "tof_file": TOF_FILE},
                "scoring": {"min_height_m": FLIGHT_MIN_HEIGHT_M}})
 
     imu = None
@@ -239,7 +245,11 @@ def util_dataset(flight_csv: str | Path, anchors_npz: str | Path, unknown_anchor
         xyz = np.vstack([acc[:, 1:], gyro[:, 1:]])
         order = np.argsort(t, kind="stable")
         imu = (t[order], sensor[order], xyz[order])
-    return ds, imu
+    tof = _stream(cols, TOF_COLS, fname) if all(c in cols for c in TOF_COLS) else None
+    if tof is None or len(tof) == 0:
+        tof = None
+        del ds.extra["source"]["tof_file"]
+    return ds, imu, tof
 
 
 def import_util(flight_csv: str | Path, anchors_npz: str | Path, out: str | Path,
@@ -250,7 +260,8 @@ def import_util(flight_csv: str | Path, anchors_npz: str | Path, out: str | Path
     Writes ``dataset.toml``, ``tdoa.csv``, ``groundtruth/trajectory.csv`` (tag
     position, with the body quaternion as extra columns), ``groundtruth/speakers.csv``
     and the extra file :data:`IMU_FILE` (``t_s, sensor, x, y, z``; sensor
-    ``accel_mps2`` in m/s^2 or ``gyro_radps`` in rad/s, body frame).
+    ``accel_mps2`` in m/s^2 or ``gyro_radps`` in rad/s, body frame) and, where the flight
+    has the ToF stream, :data:`TOF_FILE` (``t_s, range_m``).
 
     Raises
     ------
@@ -261,7 +272,7 @@ def import_util(flight_csv: str | Path, anchors_npz: str | Path, out: str | Path
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise DatasetError(f"{out}: exists and is not an empty folder, expected a new output folder "
                            "(or pass overwrite)")
-    ds, imu = util_dataset(flight_csv, anchors_npz, unknown_anchors, lever_arm_m, name)
+    ds, imu, tof = util_dataset(flight_csv, anchors_npz, unknown_anchors, lever_arm_m, name)
     if out.exists() and overwrite:
         import shutil
 
@@ -273,6 +284,10 @@ def import_util(flight_csv: str | Path, anchors_npz: str | Path, out: str | Path
             write_table(tmp / IMU_FILE, {"t_s": t, "sensor": sensor, "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]},
                         comment="IMU streams of the UTIL flight, body frame: accel_mps2 in m/s^2, gyro_radps in "
                                 "rad/s (not part of the fgslam dataset format)")
+        if tof is not None:
+            write_table(tmp / TOF_FILE, {"t_s": tof[:, 0], "range_m": tof[:, 1]},
+                        comment="downward laser range (ToF) of the UTIL flight, m, along the body's -z axis "
+                                "(not part of the fgslam dataset format)")
     log.info("%s: %d TDOA rows, %d truth poses, %d anchors (%d unknown) -> %s", Path(flight_csv).name,
              len(ds.tdoa), len(ds.truth.trajectory), len(ds.speakers), len(set(unknown_anchors)), out)
     ds.root = out
