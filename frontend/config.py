@@ -9,7 +9,8 @@ from dataclasses import dataclass
 class FrontendConfig:
     """Parameters of the audio frontend; times in s, levels in dB."""
 
-    #: overlap-save FFT length, samples (a fast length >= 2 chirp lengths); sets the streaming latency
+    #: overlap-save FFT length, samples (a fast length >= 2 chirp lengths); the streaming detector does not
+    #: wait for a full segment (it correlates the partial one), so this sets speed, not latency
     nfft: int = 8192
     #: decimated baseband rate over the widest chirp band
     oversample: float = 4.0
@@ -63,6 +64,12 @@ class FrontendConfig:
     search_half_width_s: float = 0.008
     #: window widening per missed round
     search_growth_s: float = 0.002
+    #: a round is processed once the envelope covers this long after each speaker's predicted arrival
+    #: (i.e. this much audio after the end of its chirp: its main lobe, the late gate and the nearest
+    #: reflections for the multi-path fit); a speaker missed last round (or untracked) waits for its whole
+    #: search window plus a chirp length, as does every speaker with None (in TOML: any value over
+    #: ~20 ms, e.g. 1.0). Sets the streaming latency (see docs/frontend.md, accuracy against this tail)
+    lookahead_s: float | None = 0.004
     #: all arrivals of one round lie within this span (room diagonal / c + latencies); capped at 0.45 period
     max_spread_s: float = 0.060
     #: periods folded to acquire the schedule

@@ -46,8 +46,11 @@ BAND_LEVEL_DB = -20.0
 
 #: points per decimated sample of the fine template grid (the bias table's step is 1 / 100 sample)
 _FINE = 100
+_NEAR = 3 * _FINE // 2  # the bias table needs the template within 1.5 samples of its peak
 _STEP1 = np.arange(-1, 2)  # a peak and its two neighbours
 _STEP3 = np.arange(-3, 4)  # the points around a path where its delay is re-estimated
+_ARANGE = np.arange(1 << 16)  # (a slice of it is cheaper than np.arange)
+_FAR = -(1 << 40)  # a lag whose template table position is below the table (reads the zero pad)
 
 
 class MatchedFilterBank:
@@ -111,10 +114,10 @@ class MatchedFilterBank:
         pad = self._h == 0
         self._src[pad] = 0
         self._dst[pad] = n_spk * self.n_dec
-        # noise-free envelope of each speaker's own chirp on a fine lag grid (one FFT each, not a DFT per lag)
-        fine = [self._template_fine(j) for j in range(n_spk)]
+        # noise-free envelope of each speaker's own chirp at the lags n / _FINE, |n| <= 1.5 _FINE (the bias table)
+        fine = [self.template(j, np.arange(-_NEAR, _NEAR + 1) / _FINE) for j in range(n_spk)]
         self._tables = [self._bias_table(f) for f in fine]
-        self.peak = np.array([f[0] for f in fine])
+        self.peak = np.array([f[_NEAR] for f in fine])
         # all speakers' bias tables end to end, speaker s's vertices shifted by s * _table_shift (> their span)
         self._table_ends = np.array([[v[0], v[-1]] for v, _ in self._tables])
         self._table_shift = float(2 * np.abs(self._table_ends).max() + 1)
@@ -125,8 +128,8 @@ class MatchedFilterBank:
         self.cross_talk = self._cross_talk(chirps)
         self._complex_tables(spectra)
         # half width of the main lobe (to the first minimum of the widest template), decimated samples
-        lags = np.arange(0, self.n_chirp_dec + 1) * _FINE
-        self.main_lobe_dec = int(max(np.argmax(np.diff(f[lags]) > 0) for f in fine))
+        whole = [self.template(j, np.arange(0, self.n_chirp_dec + 1)) for j in range(n_spk)]
+        self.main_lobe_dec = int(max(np.argmax(np.diff(f) > 0) for f in whole))
 
     @property
     def n_speakers(self) -> int:
@@ -192,31 +195,28 @@ class MatchedFilterBank:
         for (i, j), t in self._xtab.items():
             self._xstack[j, i] = t
         self._xdiff = np.diff(self._xstack, axis=2, append=0.0)
+        # flat copies for :meth:`_fit_rows`, each row as [0, table[:-1], 0]: positions -1 and n - 1 read 0
+        pad = lambda t: np.pad(t[:, :-1], ((0, 0), (1, 1))).ravel()  # noqa: E731
+        self._ctab_pad, self._dtab_pad = pad(self._ctab), pad(self._dtab)
+        n_tab = self._xstack.shape[2]
+        self._xstack_pad = pad(self._xstack.reshape(-1, n_tab))
+        self._xdiff_pad = pad(self._xdiff.reshape(-1, n_tab))
 
     def template(self, j: int, lag_dec: np.ndarray) -> np.ndarray:
         """Noise-free envelope magnitude of speaker ``j``'s own chirp at (fractional) decimated lags."""
         used = self._h[j] != 0
         k = self._src[j][used]
         w = self._own[j][used] * self._h[j][used] * self.decim  # the filter's response to its own chirp
-        phase = np.exp(2j * np.pi * np.outer(np.asarray(lag_dec, float) * self.decim, k - k[0]) / self.nfft)
-        return np.abs(phase @ w) / self.nfft
-
-    def _template_fine(self, j: int) -> np.ndarray:
-        """:meth:`template` at the decimated lags ``n / _FINE`` for every ``n`` (circular, negative lags at the end).
-
-        One zero-padded inverse FFT of the filter's response to its own chirp.
-        """
-        used = self._h[j] != 0
-        k = self._src[j][used]
-        n = self.nfft * _FINE // self.decim
-        spec = np.zeros(n, dtype=np.complex128)
-        spec[k - k[0]] = self._own[j][used] * self._h[j][used] * self.decim
-        return np.abs(scipy.fft.ifft(spec, workers=1)) * (n / self.nfft)
+        angle = 2 * np.pi * np.outer(np.asarray(lag_dec, float) * self.decim, k - k[0]) / self.nfft
+        phase = np.empty(angle.shape, dtype=np.complex128)  # exp(i angle) (cos and sin: numpy's cexp is slow)
+        np.cos(angle, out=phase.real)
+        np.sin(angle, out=phase.imag)
+        return np.abs((phase * w).sum(axis=1)) / self.nfft  # (no BLAS: its threads cost more than this)
 
     def _bias_table(self, fine: np.ndarray, n: int = 101) -> tuple[np.ndarray, np.ndarray]:
-        """Parabola vertex -> true offset, from the fine template (:meth:`_template_fine`)."""
+        """Parabola vertex -> true offset, from the template at the lags ``n / _FINE``, ``|n| <= _NEAR``."""
         true = np.linspace(-0.5, 0.5, n)
-        a, b, c = (fine[np.rint((i - true) * _FINE).astype(np.int64) % len(fine)] for i in (-1, 0, 1))
+        a, b, c = (fine[np.rint((i - true) * _FINE).astype(np.int64) + _NEAR] for i in (-1, 0, 1))
         vertex = 0.5 * (a - c) / (a - 2 * b + c)
         return vertex, true
 
@@ -312,58 +312,64 @@ class MatchedFilterBank:
 
     def _fit_rows(self, js: np.ndarray, z: np.ndarray, tau: np.ndarray, valid: np.ndarray,
                   iterations: int) -> tuple[np.ndarray, np.ndarray]:
-        """The alternation of :meth:`fit_paths_many` for rows with two paths or more (padded paths: ``~valid``)."""
+        """The alternation of :meth:`fit_paths_many` for rows with two paths or more (padded paths: ``~valid``).
+
+        Written for few numpy calls (their overhead, not the arithmetic, is the cost): a padded path
+        stands on the row's first path with its template columns zeroed; the tables are read
+        through zero-padded copies, so no masks for points beyond a template.
+        """
         n_rows, n_lags = z.shape
         width = tau.shape[1]
-        lobe = self.main_lobe_dec
-        far = -1e9  # a padded path's delay: its template is 0 at every point
-        tau = np.where(valid, tau, far)
-        r_idx = np.arange(n_rows)
-        ctab, dtab = self._ctab.ravel(), self._dtab.ravel()
+        lobe, step = self.main_lobe_dec, self._tab_step
+        padded = not valid.all()
+        keep = valid[:, None, :] if padded else None  # zeroes a padded path's template columns
+        tau = np.where(valid, tau, tau[:, :1]) if padded else tau
         n_tab = self._ctab.shape[1]
-        tab_row = (js * n_tab)[:, None, None]
+        tab_row = (js * (n_tab + 1) + 1)[:, None, None]  # into the zero-padded flat tables
         row_js = np.repeat(js, width)
-        eye = np.eye(width)
+        r_col = np.arange(n_rows)[:, None]
+        flat_best = np.arange(n_rows * width) * len(_STEP3)
+        diag = np.arange(width)
         for _ in range(iterations):
             centre = np.rint(tau).astype(np.int64)
-            # (padded paths sit at -1e9: never the latest; for the earliest, the first path stands in)
-            lo_i = np.maximum(0, np.where(valid, centre, centre[:, :1]).min(axis=1) - lobe)
-            hi_i = np.minimum(n_lags, centre.max(axis=1) + lobe + 2)
-            n_idx = hi_i - lo_i
-            n_fit = int(n_idx.max())
-            idx = lo_i[:, None] + np.arange(n_fit)[None, :]  # (S, N)
-            in_fit = idx < hi_i[:, None]
-            _clip_index(idx, n_lags - 1)
+            lo_i = np.maximum(centre.min(axis=1) - lobe, 0)
+            hi_i = np.minimum(centre.max(axis=1) + lobe + 2, n_lags)
+            n_fit = int((hi_i - lo_i).max())
+            idx = lo_i[:, None] + _ARANGE[:n_fit]  # (S, N)
             local = _clip_index(centre[:, :, None] + _STEP3, n_lags - 1)  # (S, P, 7)
-            points = np.concatenate([idx, local.reshape(n_rows, -1)], axis=1)
+            # a row's points past its own span (rows' spans differ) read the zero pad: out of its fit
+            points = np.concatenate([np.where(idx < hi_i[:, None], idx, _FAR), local.reshape(n_rows, -1)], axis=1)
+            np.minimum(idx, n_lags - 1, out=idx)
             # template of each row's speaker at every point, for every path: (S, N + 7P, P)
             # table position (points + half) * step - tau * step: the points are integers and the step an
             # integer, so the fractional part (the interpolation weight) is the same for every point of a path
-            shift = -tau * self._tab_step
+            shift = tau * -step
             whole = np.floor(shift)
             f = (shift - whole)[:, None, :]
-            k = ((points + self._tab_half) * self._tab_step)[:, :, None] + whole.astype(np.int64)[:, None, :]
-            outside = (k < 0) | (k >= n_tab - 1)
-            _clip_index(k, n_tab - 2)
+            k = (points * step + self._tab_half * step)[:, :, None] + whole.astype(np.int64)[:, None, :]
+            np.maximum(k, -1, out=k)  # -1 and n_tab - 1: the zero pads (0 beyond the template)
+            np.minimum(k, n_tab - 1, out=k)
             k += tab_row
-            basis = ctab[k] + f * dtab[k]  # linear interpolation (:meth:`_interp`)
-            basis[outside] = 0.0
-            fit_basis = basis[:, :n_fit] * in_fit[:, :, None]
+            basis = self._ctab_pad[k] + f * self._dtab_pad[k]  # linear interpolation (:meth:`_interp`)
+            if padded:
+                basis *= keep
+            fit_basis = basis[:, :n_fit]
             fit_h = fit_basis.conj().transpose(0, 2, 1)
             gram = fit_h @ fit_basis
             trace = np.diagonal(gram, axis1=1, axis2=2).real.sum(axis=1)
-            gram += (1e-12 * trace)[:, None, None] * eye  # (adds exact zeros off the diagonal)
-            amp = np.linalg.solve(gram, fit_h @ (z[r_idx[:, None], idx] * in_fit)[:, :, None])[:, :, 0]
+            gram[:, diag, diag] += (1e-12 * trace)[:, None]
+            amp = np.linalg.solve(gram, fit_h @ z[r_col, idx][:, :, None])[:, :, 0]
             # residual at each path's 7 local points with the other paths removed
             loc = basis[:, n_fit:].reshape(n_rows, width, len(_STEP3), width)
             own = np.diagonal(loc, axis1=1, axis2=3).transpose(0, 2, 1)  # (S, P, 7): path p at its own points
             others = (loc @ amp[:, None, :, None])[..., 0] - own * amp[:, :, None]
-            r = z[r_idx[:, None, None], local] - others
+            r = z[r_col[:, :, None], local] - others
             rp = (r.real ** 2 + r.imag ** 2).reshape(n_rows * width, len(_STEP3))
             best = np.argmax(rp[:, 1:-1], axis=1) + 1
-            tau = local.reshape(n_rows * width, -1)[np.arange(n_rows * width), best] \
-                + self._refine_rows(row_js, rp, best)
-            tau = np.where(valid, tau.reshape(n_rows, width), far)
+            tau = local.ravel()[flat_best + best] + self._refine_rows(row_js, rp, best)
+            tau = tau.reshape(n_rows, width)
+            if padded:
+                tau = np.where(valid, tau, tau[:, :1])
         return tau, amp
 
     def split_first(self, j: int, z: np.ndarray, tau: np.ndarray, amp: np.ndarray, noise_power: float,
@@ -474,7 +480,7 @@ class MatchedFilterBank:
                                origin: int = 0) -> np.ndarray:
         """:meth:`cancel_cross_talk` for several speakers at once: ``z`` (S, L), row ``s`` speaker ``js[s]``'s."""
         out = np.array(z, dtype=np.complex128, order="C")  # a copy
-        n_lags = out.shape[1]
+        width = out.shape[1]
         pairs = [(r, i) for r, j in enumerate(js) for i in paths if i != j and (i, j) in self._xtab]
         if not pairs:
             return out
@@ -486,18 +492,29 @@ class MatchedFilterBank:
         tgt = np.asarray(js, dtype=np.int64)[row]
         rot = np.exp(2j * np.pi * ((self._kc[who] - self._kc[tgt]) * ((origin + tau) * self.decim % self.nfft))
                      / self.nfft)
-        m = tau.astype(np.int64)[:, None] + np.arange(-self._tab_half, self._tab_half + 1)[None, :]
-        inside = (m >= 0) & (m < n_lags)
-        x = (m - tau[:, None] + self._tab_half) * self._tab_step
+        # template position of lag int(tau) + d (d = -half .. half): (d + half - frac(tau)) * step, so the
+        # interpolation weight is one per path and the table index a per-path offset plus d * step
+        start = tau.astype(np.int64)
+        shift = (start - tau) * self._tab_step
+        whole = np.floor(shift)
+        f = (shift - whole)[:, None]
         n_tab = self._xstack.shape[2]
-        outside = ~inside | (x < 0) | (x >= n_tab - 1)
-        k = _clip_index(x.astype(np.int64), n_tab - 2)
-        f = x - k
-        k += ((tgt * self.n_speakers + who) * n_tab)[:, None]
-        leak = (amp * rot)[:, None] * (self._xstack.ravel()[k] + f * self._xdiff.ravel()[k])
-        leak[outside] = 0.0
-        # subtracted path by path in order (unbuffered), into the lags inside each row
-        np.subtract.at(out.ravel(), (row[:, None] * n_lags + m)[inside], leak[inside])
+        span = np.arange(0, 2 * self._tab_half + 1) * self._tab_step
+        k = span[None, :] + whole.astype(np.int64)[:, None]
+        np.maximum(k, -1, out=k)  # -1 and n_tab - 1: the zero pads
+        np.minimum(k, n_tab - 1, out=k)
+        k += ((tgt * self.n_speakers + who) * (n_tab + 1) + 1)[:, None]
+        d = self._xdiff_pad[k]
+        d = (d.view(np.float64).reshape(*k.shape, 2) * f[:, :, None]).view(np.complex128)[..., 0]  # f * d, real f
+        leak = (amp * rot)[:, None] * (self._xstack_pad[k] + d)
+        # summed into the lags inside each row (real and imaginary parts: bincount is fast), then subtracted
+        m = start[:, None] + np.arange(-self._tab_half, self._tab_half + 1)[None, :]
+        inside = (m >= 0) & (m < width)
+        at = (row[:, None] * width + m)[inside]
+        leak = leak[inside]
+        flat = out.ravel()
+        flat.real -= np.bincount(at, leak.real, minlength=len(flat))
+        flat.imag -= np.bincount(at, leak.imag, minlength=len(flat))
         return out
 
     def _interp(self, tab: np.ndarray, lag_dec: np.ndarray) -> np.ndarray:

@@ -1,14 +1,20 @@
 """Streaming detector: audio blocks in, arrivals of completed rounds out.
 
 The batch path (:func:`frontend.pipeline.detect`) drives this same core over
-large blocks. The core cuts its input into fixed overlap-save segments that do
-not depend on how the caller blocks the audio, so streaming with 4096-sample
-blocks gives the batch arrivals bit for bit.
+large blocks, and nothing the core computes depends on how the caller blocks
+the audio, so streaming with any block size gives the batch arrivals bit for bit:
 
-A round is reported as soon as the envelope covers the last of its search
-windows plus one chirp length (the later paths of the multi-path fit): about
-one FFT hop (``nfft`` samples, 0.16 s at 8192 / 48 kHz) plus ~20 ms after the
-round's last chirp; the very first rounds wait for acquisition
+* a fixed overlap-save grid (segments of ``nfft`` samples every ``hop``) feeds
+  acquisition and the noise floors;
+* each round is processed from its own overlap-save segment, the one whose
+  valid lags end where the round needs them (``lookahead_s`` after the
+  latest predicted arrival, or its whole search window plus a chirp length for a
+  speaker missed last round). That segment depends only on the tracks and the
+  audio, and it is complete as soon as the audio the round needs is in.
+
+So a round is reported once ``lookahead_s`` (4 ms) of audio after the end of its
+last chirp has been pushed (plus up to 2 decimated samples): no waiting for a
+full FFT hop. The very first rounds wait for acquisition
 (``acquisition_periods`` periods).
 
 Per round: (1) first-path pick per speaker in its search window, gated
@@ -112,8 +118,9 @@ class StreamingDetector:
         self._spread = min(cfg.max_spread_s, 0.45 * self.period_s)
         self._n_period = int(np.ceil(self.period_s / dt))
         # input buffer (samples) and envelope ring (decimated lags), both with the global index of element 0
-        self._buf = np.zeros(0)
-        self._buf_start = 0
+        self._audio = np.zeros(0)  # stream samples kept (from _audio_start), for the segments still to come
+        self._audio_start = 0
+        self._buf_start = 0  # start of the fixed grid's next segment, samples
         self._env = np.zeros((self.n_speakers, 0), dtype=np.complex128)  # complex baseband correlation
         self._env_start = 0
         self._floor = np.zeros((self.n_speakers, 0))  # noise floor per segment (median envelope power)
@@ -131,6 +138,7 @@ class StreamingDetector:
         self._cached: tuple[int, list[tuple[int, int]]] | None = None
         self._last_center: tuple[int, float] | None = None
         self.rounds_reported = 0
+        self._grid_cap = 0  # fixed-grid lags below this are complete whatever the blocking (_noise_floor)
         self._level = 0.0  # envelope power of the loudest recent pick
 
     # ------------------------------------------------------------------ input
@@ -146,12 +154,12 @@ class StreamingDetector:
             self.clipped += int(np.count_nonzero(mag >= self.cfg.clip_level))
             self.peak_abs = max(self.peak_abs, float(mag.max()))
         self.samples_seen += len(block)
-        self._buf = np.concatenate([self._buf, block]) if len(self._buf) else block.copy()
+        self._audio = np.concatenate([self._audio, block]) if len(self._audio) else block.copy()
         out: list[Arrival] = []
-        while len(self._buf) >= self.mf.nfft:
-            self._segment(self._buf[:self.mf.nfft])
+        while self.samples_seen - self._buf_start >= self.mf.nfft:
+            self._segment()
             out += self._advance()
-        return out
+        return out + self._advance()
 
     def flush(self) -> list[Arrival]:
         """End of stream: process the tail (zero-padded) and the rounds it completes."""
@@ -159,13 +167,17 @@ class StreamingDetector:
             n_valid = max(0, self.samples_seen - self.mf.n_chirp + 1)  # lags whose whole chirp was recorded
             self._valid_end = -(-n_valid // self.mf.decim)
             while self._buf_start < n_valid:
-                seg = np.zeros(self.mf.nfft)
-                seg[:len(self._buf)] = self._buf[:self.mf.nfft]
-                self._segment(seg)
+                self._segment()
         return self._advance()
 
-    def _segment(self, seg: np.ndarray) -> None:
-        z = self.mf.baseband(seg, self._buf_start)
+    def _samples(self, start: int) -> np.ndarray:
+        """``nfft`` stream samples from ``start`` (zeros past the end of the stream)."""
+        seg = self._audio[start - self._audio_start:start - self._audio_start + self.mf.nfft]
+        return seg if len(seg) == self.mf.nfft else np.pad(seg, (0, self.mf.nfft - len(seg)))
+
+    def _segment(self) -> None:
+        """The next segment of the fixed overlap-save grid (acquisition, noise floors, wide windows)."""
+        z = self.mf.baseband(self._samples(self._buf_start), self._buf_start)
         self._env = np.concatenate([self._env, z], axis=1)
         power = z[:, ::4].real ** 2 + z[:, ::4].imag ** 2
         k = power.shape[1] // 2  # the median per speaker (as np.median: partition, mean of the middle two)
@@ -175,13 +187,37 @@ class StreamingDetector:
             part = np.partition(power, (k - 1, k), axis=1)
             med = (part[:, k - 1] + part[:, k]) / 2
         self._floor = np.concatenate([self._floor, med[:, None]], axis=1)
-        self._buf = self._buf[self.mf.hop:]
         self._buf_start += self.mf.hop
 
     @property
     def _env_end(self) -> int:
+        """End of the fixed grid's envelope, decimated lags."""
         end = self._env_start + self._env.shape[1]
         return end if self._valid_end is None else min(end, self._valid_end)
+
+    def _round_segment(self, need: int) -> int:
+        """First decimated lag of round's own segment: the one whose valid lags end at ``need``."""
+        return max(0, need - self.mf.hop_dec)
+
+    def _ready(self, need: int) -> bool:
+        """Is the audio for a round needing the envelope up to lag ``need`` in?"""
+        seg0 = self._round_segment(need)
+        return self.samples_seen >= seg0 * self.mf.decim + self.mf.nfft and self._env_end >= seg0
+
+    def _round_env(self, lo: int, hi: int, need: int) -> np.ndarray:
+        """Complex envelope at decimated lags [lo, hi) for a round needing it up to ``need``.
+
+        From the round's own overlap-save segment, the one whose valid lags end at
+        ``need`` (lags before it, if any, from the fixed grid): it depends only on ``need``
+        and the audio, not on how the stream was blocked, and it is complete as soon as
+        the audio up to ``need`` is in -- no waiting for a fixed segment to fill.
+        """
+        seg0 = self._round_segment(need)
+        z = self.mf.baseband(self._samples(seg0 * self.mf.decim), seg0 * self.mf.decim)
+        own = z[:, max(0, lo - seg0):hi - seg0]
+        if lo >= seg0:
+            return own
+        return np.concatenate([self._env[:, lo - self._env_start:seg0 - self._env_start], own], axis=1)
 
     def _trim(self, keep_from: int) -> None:
         cut = keep_from - self._env_start
@@ -192,15 +228,27 @@ class StreamingDetector:
         if drop > 0:
             self._floor = self._floor[:, drop:]
             self._floor_start += drop
+        # audio: the fixed grid's next segment and every round segment still to come start after this
+        drop = min(self._buf_start, self._env_start * self.mf.decim) - self.mf.nfft - self._audio_start
+        if drop > 0:
+            self._audio = self._audio[drop:]
+            self._audio_start += drop
 
     def _noise_floor(self, j: int, lo: int, hi: int) -> float:
-        """Largest segment floor over the period before ``hi`` (decimated lags)."""
+        """Largest segment floor over the period before ``hi`` (decimated lags).
+
+        Only segments of the fixed grid that start no later than the round's own segment
+        (:meth:`_round_env`): they are complete once the round's audio is in, in batch and
+        streaming alike.
+        """
         seg_lo = max(0, (hi - self._n_period) // self.mf.hop_dec - self._floor_start)
-        seg_hi = min(self._floor.shape[1], hi // self.mf.hop_dec + 1 - self._floor_start)
+        seg_hi = min(self._floor.shape[1], hi // self.mf.hop_dec + 1, self._grid_cap // self.mf.hop_dec + 1) \
+            - self._floor_start
         return float(self._floor[j, seg_lo:seg_hi].max()) if seg_hi > seg_lo else 0.0
 
     # ------------------------------------------------------------------ association
     def _advance(self) -> list[Arrival]:
+        """Process the rounds whose audio is in."""
         out: list[Arrival] = []
         finished = self._valid_end is not None
         while True:
@@ -211,11 +259,11 @@ class StreamingDetector:
             if self._cached is None or self._cached[0] != self._next_k:
                 self._cached = (self._next_k, self._windows(self._next_k))
             windows = self._cached[1]
-            need = max(hi for _, hi in windows) + self._ahead
-            if need > self._env_end and not finished:
+            need = self._need(self._next_k, windows)
+            if not finished and not self._ready(need):
                 break
-            if min(lo for lo, _ in windows) >= self._env_end:
-                break  # finished, and this round is past the end of the recording
+            if finished and min(lo for lo, _ in windows) >= self._env_end:
+                break  # this round is past the end of the recording
             out += self._process_round(self._next_k, windows)
             self._cached = None
         return out
@@ -267,6 +315,21 @@ class StreamingDetector:
         self._next_k = k
         log.debug("acquired %d of %d speakers at %.3f s, first round %d", ok.sum(), self.n_speakers, first_t, k)
         return True
+
+    def _need(self, k: int, windows: list[tuple[int, int]]) -> int:
+        """Decimated lag up to which round ``k`` needs the envelope (exclusive).
+
+        A speaker tracked last round: ``lookahead_s`` after its prediction (its arrival may be
+        late by the late gate only); else its whole window plus a chirp length (later paths).
+        """
+        la = self.cfg.lookahead_s
+        need = []
+        for tr, (_, hi) in zip(self._tracks, windows):
+            n = hi + self._ahead
+            if la is not None and tr is not None and tr.k == k - 1:
+                n = min(n, int(np.ceil((tr.predict(k) + la) / self._dt)) + 1)
+            need.append(n)
+        return max(need)
 
     def _windows(self, k: int) -> list[tuple[int, int]]:
         """Search window [lo, hi) per speaker, decimated lags."""
@@ -356,10 +419,12 @@ class StreamingDetector:
         cfg = self.cfg
         mf = self.mf
         base = self._env_start
-        end = self._env_end - base
+        need = self._need(k, windows)
+        self._grid_cap = self._round_segment(need)  # (see _noise_floor)
+        end = (need if self._valid_end is None else min(need, self._valid_end)) - base
         lo_all = max(0, min(lo for lo, _ in windows) - self._lookback - self._n_pre - mf.n_chirp_dec - 2 - base)
-        hi_all = min(end, max(hi for _, hi in windows) + self._ahead - base)
-        zreg = self._env[:, lo_all:hi_all]
+        hi_all = end
+        zreg = self._round_env(base + lo_all, base + hi_all, need)
         region = zreg.real ** 2 + zreg.imag ** 2
         # cross-talk bound: other speakers' envelope (max over a chirp length) times their leakage into us
         near = scipy.ndimage.maximum_filter1d(region, 2 * mf.n_chirp_dec + 1, axis=1, mode="nearest")
@@ -480,7 +545,7 @@ class StreamingDetector:
         self._cached = (k + 1, self._windows(k + 1))
         keep = min(lo for lo, _ in self._cached[1]) - self._lookback - self._n_pre - mf.n_chirp_dec \
             - self._n_period - 4
-        self._trim(max(self._env_start, keep))
+        self._trim(min(max(self._env_start, keep), self._env_start + self._env.shape[1]))
         if out:
             self.rounds_reported += 1
         return out

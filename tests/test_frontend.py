@@ -28,6 +28,8 @@ CLEAN_TOL_S = 1e-6
 ECHO_TOL_S = 5e-6
 #: streaming vs batch
 STREAM_TOL_S = 1e-6
+#: a round reported this much after lookahead_s of audio past its last chirp, at most (track error, rounding)
+PROMPT_TOL_S = 0.0005
 #: several speakers' multi-path fits in one batch vs one at a time (rounding only), s
 BATCH_TOL_S = 1e-12
 #: range accuracy at 20 dB in-band SNR (per-chirp band), median, m
@@ -160,27 +162,34 @@ def test_clock_drift_over_long_recording_keeps_numbering():
     assert np.max(np.abs(errors(found, truth))) < CLEAN_TOL_S
 
 
-def test_streaming_equals_batch():
+@pytest.mark.parametrize("block", [4096, 511])
+def test_streaming_equals_batch(block):
+    # each round comes from its own overlap-save segment, whatever the blocking
     truth = schedule(30)
     sigma = noise_sigma(CHIRPS[0], FS_HZ, abs(BANK[0].f1_hz - BANK[0].f0_hz), 5.0)
     x = recording(CHIRPS, FS_HZ, truth, 3.3, echoes=[[(0.0015, 0.8)]] * 4, noise_std=sigma, seed=5)
-    batch, stream = run(x), run(x, block=4096)
+    batch, stream = run(x), run(x, block=block)
     assert [(a.round, a.speaker) for a in batch] == [(a.round, a.speaker) for a in stream]
     assert np.max(np.abs(np.array([a.t_s for a in batch]) - [a.t_s for a in stream])) < STREAM_TOL_S
 
 
 def test_streaming_reports_rounds_promptly():
+    # a round is out once lookahead_s of audio after its last chirp is in (plus the block being filled):
+    # the round's own overlap-save segment is correlated, no waiting for a full FFT hop
     truth = schedule(30)
     x = recording(CHIRPS, FS_HZ, truth, 3.3)
+    block = 256
     det = StreamingDetector(CHIRPS, FS_HZ, period_s=PERIOD_S, first_s=0.1)
-    cfg = det.cfg
-    latency = []
-    for s in range(0, len(x), 4096):
-        for a in det.push(x[s:s + 4096]):
-            if a.speaker == 3:
-                latency.append((s + 4096) / FS_HZ - a.t_s)
-    bound = (cfg.nfft + 4096) / FS_HZ + cfg.search_half_width_s + 0.011
-    assert len(latency) > 20 and max(latency[5:]) < bound
+    chirp_s, cfg = len(CHIRPS[0]) / FS_HZ, det.cfg
+    delay_s = []
+    for s in range(0, len(x), block):
+        for a in det.push(x[s:s + block]):
+            if a.speaker == 3:  # the round's last chirp
+                delay_s.append((s + block) / FS_HZ - (truth[a.round, 3] + chirp_s))
+    delay_s = np.array(delay_s[5:])  # after acquisition
+    assert len(delay_s) > 20
+    assert np.all(delay_s >= cfg.lookahead_s - 2 * det.mf.decim / FS_HZ)
+    assert np.all(delay_s < cfg.lookahead_s + block / FS_HZ + PROMPT_TOL_S)
 
 
 def test_bank_cross_talk_is_low():

@@ -6,9 +6,14 @@ and the incremental iSAM2 session as fast as possible on one core
 (``--speed max``), and the final online estimate is compared with a batch
 solve of the same streamed arrivals.
 
-Latency per round (after the bootstrap): from handing the completing block to
-the frontend until the pose is out (frontend work on that block + iSAM2
-update); the estimator's share alone is listed too. Memory: resident size
+Latency per round (after the bootstrap), as issue 8 defines it: from the last
+sample of the round's last chirp entering the stream to the updated pose =
+stream delay (audio time from that sample to the end of the block that completes
+the round: the frontend's look-ahead ``[frontend] lookahead_s`` plus the wait for
+the block to fill) + processing (wall time from handing that block to the
+frontend until the pose is out: frontend work on it + iSAM2 update; the
+estimator's share alone is listed too). Blocks of ``--block-size`` samples
+(default 512, a sound card's size; ``[online] block_size`` defaults to 4096). Memory: resident size
 sampled every 30 s of stream; its growth per 1000 rounds after the bootstrap.
 
     python experiments/bench/online.py             # 10-minute recording
@@ -16,6 +21,7 @@ sampled every 30 s of stream; its growth per 1000 rounds after the bootstrap.
     python experiments/bench/online.py --realtime  # paced at real time (takes the recording's length)
     python experiments/bench/online.py --replay    # estimator only, on the arrivals of the last run
     python experiments/bench/online.py --lag-s 0   # full iSAM2 instead of the 30 s fixed-lag smoother
+    python experiments/bench/online.py --block-size 4096 --lookahead-s 0.01   # other streaming settings
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ from fgslam.tools.results import read_tum  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 LONG = Path("/tmp/fgslam-online-10min")
-TARGETS = {"latency median (ms)": 20.0, "latency p95 (ms)": 50.0, "speed (x real time)": 50.0,
+TARGETS = {"end to end median (ms)": 20.0, "end to end p95 (ms)": 50.0, "speed (x real time)": 50.0,
            "online vs batch, max pose (m)": 0.01}
 
 
@@ -61,12 +67,21 @@ def long_recording() -> Path:
     return LONG
 
 
-def _config(lag_s: float | None) -> dict:
+def _config(lag_s: float | None, block_size: int | None = None, lookahead_s: float | None = -1.0) -> dict:
     cfg = load_run_config(None)
     cfg["isam2"].progress = False
     if lag_s is not None:
         cfg["online"].lag_s = lag_s
+    if block_size is not None:
+        cfg["online"].block_size = block_size
+    if lookahead_s is None or lookahead_s >= 0:
+        cfg["frontend"].lookahead_s = lookahead_s
     return cfg
+
+
+def _stats(x: list[float]) -> dict:
+    x = np.asarray(x, dtype=float)
+    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(x.max()), "n": len(x)}
 
 
 def _compare(ds, arrivals, cfg, t_s: np.ndarray, xyz: np.ndarray, speakers: dict) -> dict:
@@ -94,12 +109,14 @@ def _memory(rss_mb: list, bootstrap_rounds: int) -> dict:
             "rss_per_1000_rounds_mb": float((after[-1, 1] - after[0, 1]) / max(1, after[-1, 2] - after[0, 2]) * 1000)}
 
 
-def bench(path: Path, speed: float | None, lag_s: float) -> dict:
+def bench(path: Path, speed: float | None, lag_s: float, block_size: int, lookahead_s: float | None) -> dict:
     """End to end: recording -> streaming frontend -> session -> results, then the batch comparison."""
     ds = load_dataset(path)
-    cfg = _config(lag_s)
+    cfg = _config(lag_s, block_size, lookahead_s)
+    events: list[tuple[float, float]] = []  # (processing ms, stream delay s) per pose update
     with tempfile.TemporaryDirectory(prefix="fgslam-bench-online-") as out:
-        metrics = run_online(ds, out, cfg, speed=speed)
+        metrics = run_online(ds, out, cfg, speed=speed,
+                             listeners=[lambda ev: events.append((ev.latency_ms, ev.delay_s))])
         t_s, xyz = read_tum(Path(out) / "trajectory.tum")
         arrivals = _load_arrivals(Path(out) / "arrivals.csv", "arrivals.csv", ds.speaker_ids, True)
         shutil.copyfile(Path(out) / "arrivals.csv", _arrivals_cache(path))
@@ -108,7 +125,10 @@ def bench(path: Path, speed: float | None, lag_s: float) -> dict:
                          ["speaker", *axes])
     speakers = {sid: np.array([tab.columns[a][i] for a in axes]) for i, sid in enumerate(tab.columns["speaker"])}
     on = metrics["info"]["online"]
+    tracked = events[len(events) - on["latency_ms"]["n"]:]  # the rounds after the bootstrap
     return {"mode": "end to end", "dataset": ds.name, "stream_s": on["stream_s"],
+            "end_to_end": _stats([lat + 1e3 * delay for lat, delay in tracked]),
+            "block_size": cfg["online"].block_size, "lookahead_s": cfg["frontend"].lookahead_s,
             "rounds": metrics["info"]["n_rounds"], "latency": on["latency_ms"], "session": on["session_ms"],
             "delay": on["stream_delay_ms"], "bootstrap_ms": on["bootstrap_latency_ms"], "speed_x": on["speed_x"],
             "rmse_m": metrics.get("trajectory", {}).get("rmse_m"), "rebootstraps": metrics["info"]["rebootstraps"],
@@ -140,7 +160,8 @@ def replay(path: Path, lag_s: float) -> dict:
                  for m in range(a, b)]
         tracking = session.tracking
         tic, tic_cpu = time.perf_counter(), time.process_time()
-        session.add_round(group, float(arr.t_s[a:b].max()) + 0.2)  # the frontend's look-ahead, about
+        # stream time when the round is out: chirp (10 ms) + look-ahead (4 ms) + half a 512-sample block, about
+        session.add_round(group, float(arr.t_s[a:b].max()) + 0.02)
         if tracking:
             latency.append(1e3 * (time.perf_counter() - tic))
             cpu.append(1e3 * (time.process_time() - tic_cpu))
@@ -172,13 +193,23 @@ def table(r: dict) -> str:
         ("mode", r["mode"], f"lag {r['lag_s']:g} s" if r["lag_s"] else "full iSAM2"),
         ("dataset", r["dataset"], ""),
         ("stream (s) / rounds", f"{r['stream_s']:.0f} / {r['rounds']}", ""),
-        ("latency median (ms)", f"{lat['median']:.1f}", f"<= {TARGETS['latency median (ms)']:g}"),
-        ("latency p95 (ms)", f"{lat['p95']:.1f}", f"<= {TARGETS['latency p95 (ms)']:g}"),
-        ("latency max (ms)", f"{lat['max']:.1f}", ""),
+    ]
+    if "end_to_end" in r:
+        e2e = r["end_to_end"]
+        ahead = "whole window" if r["lookahead_s"] is None else f"{1e3 * r['lookahead_s']:g}"
+        rows += [
+            ("block (samples) / lookahead (ms)", f"{r['block_size']} / {ahead}", ""),
+            ("end to end median (ms)", f"{e2e['median']:.1f}", f"<= {TARGETS['end to end median (ms)']:g}"),
+            ("end to end p95 (ms)", f"{e2e['p95']:.1f}", f"<= {TARGETS['end to end p95 (ms)']:g}"),
+            ("end to end max (ms)", f"{e2e['max']:.1f}", "(last chirp sample -> pose)"),
+        ]
+    rows += [
+        ("processing median / p95 / max (ms)" if r["delay"] else "latency median / p95 / max (ms)",
+         f"{lat['median']:.1f} / {lat['p95']:.1f} / {lat['max']:.1f}", "(block in -> pose out)"),
         ("  estimator part median / p95 / max (ms)" if r["delay"] else "  CPU time median / p95 / max (ms)",
          f"{ses['median']:.1f} / {ses['p95']:.1f} / {ses['max']:.1f}", ""),
         ("bootstrap round latency (ms)", f"{r['bootstrap_ms']:.0f}", ""),
-        ("stream delay median / p95 (ms)", f"{dly['median']:.0f} / {dly['p95']:.0f}", "(frontend look-ahead)"),
+        ("stream delay median / p95 (ms)", f"{dly['median']:.1f} / {dly['p95']:.1f}", "(look-ahead + block fill)"),
         ("speed (x real time)", f"{r['speed_x']:.1f}", f">= {TARGETS['speed (x real time)']:g}"),
         ("RSS after bootstrap / at end (MB)", f"{r['rss_first_mb']:.0f} / {r['rss_last_mb']:.0f}", ""),
         ("RSS growth per 1000 rounds (MB)", f"{r['rss_per_1000_rounds_mb']:.1f}", "(graph only)"),
@@ -207,12 +238,16 @@ def main() -> None:
     ap.add_argument("--lag-s", type=float, default=None,
                     help="[online] lag_s: > 0 = fixed-lag smoother of that lag (default: the config default, 30 s), "
                          "0 = full iSAM2")
+    ap.add_argument("--block-size", type=int, default=512, help="samples per audio block (default 512)")
+    ap.add_argument("--lookahead-s", type=lambda v: None if v.lower() == "none" else float(v), default=-1.0,
+                    help="[frontend] lookahead_s, s ('none': whole search windows; default: the config default)")
     ap.add_argument("--replay", action="store_true",
                     help="estimator only: replay the streamed arrivals of an earlier run (or batch-detected ones)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     path = REPO / "data" / "room2d" if args.quick else long_recording()
-    result = replay(path, args.lag_s) if args.replay else bench(path, 1.0 if args.realtime else None, args.lag_s)
+    result = replay(path, args.lag_s) if args.replay else bench(path, 1.0 if args.realtime else None, args.lag_s,
+                                                               args.block_size, args.lookahead_s)
     print(table(result))
 
 
