@@ -6,7 +6,13 @@ Tolerances (physical units):
 - latency: per-speaker latency (vs the reference speaker) to < 15 us and clock drift to < 0.5 ppm
   with 2 us timing noise;
 - unknown (per-round independent) clock: speakers to < 2 cm with 10 us timing noise;
-- 5 % late echo outliers: speakers to < 2 cm (robust kernel).
+- 5 % late echo outliers: speakers to < 2 cm (robust kernel);
+- no odometry, half the arrivals of two of the three known speakers 0.3-2 m late in the first 4 s: speakers and
+  trajectory to < 2 cm; per-speaker noise fitted from residuals to within 30 % of the simulated sigma;
+- clock line by consensus with 35 % clustered wrong offsets: offset to < 1 mm, drift to < 0.05 mm/round;
+- robust ring search and refinement with 20 % echoes (0.5-2.5 m late): speaker to < 30 cm / 2 cm;
+- constant-velocity factor: error equal to the analytic second difference to 1e-9 (m/s);
+- SNR weighting: per-arrival sigma factor equal to the amplitude ratio 10^(dB/20) (exact), solve < 2 cm.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ import pytest
 
 from fgslam.backend.graph import GraphConfig, Problem
 from fgslam.backend.graph import State
-from fgslam.backend.init import align_yaw, ring_search
+from fgslam.backend.init import align_yaw, line_ransac, refine_ring, ring_search
 from fgslam.backend.measurements import build_rounds
 from fgslam.backend.solve import Isam2Config, solve_batch, solve_isam2
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset
@@ -227,3 +233,99 @@ def test_odometry_that_does_not_cover_the_rounds_is_refused():
     with pytest.raises(SolverError, match=r"odometry.csv: covers .* graph.use_odometry=false"):
         build_rounds(ds)
     assert build_rounds(ds, use_odometry=False).odo_position_m is None
+
+
+def _late_echoes(ds, speakers, rounds, rng) -> None:
+    """Make half the arrivals of ``speakers`` in the first ``rounds`` 0.3-2 m late (echoes picked)."""
+    a = ds.arrivals
+    sel = np.isin(a.speaker, speakers) & (a.round < rounds) & (rng.random(len(a)) < 0.5)
+    a.t_s = a.t_s + sel * rng.uniform(0.3, 2.0, len(a)) / ds.speed_of_sound_mps
+
+
+def test_without_odometry_survives_echoes_on_known_speakers_at_the_start():
+    # the multilateration from the known speakers sees mirror solutions and echo-corrupted rounds
+    # clustered at the start: the clock line must come from consensus, not a re-weighted fit
+    ds, _ = make_dataset(SyntheticConfig(seed=12, odometry=False, known_speakers=3, n_speakers=5,
+                                         duration_s=20.0, arrival_sigma_s=20e-6))
+    _late_echoes(ds, [1, 2], 40, np.random.default_rng(3))
+    est = solve_batch(ds, {})
+    spk, traj = _errors(ds, est)
+    assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M
+
+
+def test_per_speaker_noise_from_residuals():
+    sigma_s = np.array([10e-6, 10e-6, 60e-6, 10e-6])  # speaker S2 six times noisier
+    ds, _ = make_dataset(SyntheticConfig(seed=13, duration_s=30.0, arrival_sigma_s=0.0))
+    a = ds.arrivals
+    a.t_s = a.t_s + np.random.default_rng(4).normal(0.0, sigma_s[a.speaker])
+    est = solve_batch(ds, {})
+    spk, traj = _errors(ds, est)
+    assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M
+    # the fit at the solution: offsets re-estimated as each round's median residual
+    problem = Problem(ds, build_rounds(ds), GraphConfig())
+    K = len(problem.rounds)
+    st = State(est.position_m, est.yaw_rad, np.array([est.speakers[s.id] for s in ds.speakers]), np.zeros(K),
+               np.zeros(4))
+    res = problem.residuals(st)
+    i = problem.rounds.round_idx[problem.m_idx]
+    st.bias_m = -np.array([np.median(res[i == k]) for k in range(K)])
+    assert problem.refit_noise(st)
+    true_m = np.maximum(sigma_s * ds.speed_of_sound_mps, GraphConfig().range_sigma_m)
+    assert np.all(np.abs(problem.speaker_sigma_m / true_m - 1) < 0.3)
+
+
+def test_line_ransac_ignores_clustered_wrong_offsets():
+    rng = np.random.default_rng(5)
+    k = np.arange(150.0)
+    b = -1.66 + 0.0007 * k + rng.normal(0, 0.01, 150)
+    b[:50:2] += rng.uniform(-5.0, -0.5, 25)  # mirror solutions, all early and all on one side
+    b[60:140:4] += rng.uniform(0.3, 1.0, 20)  # echo-corrupted rounds
+    c0, c1 = line_ransac(k, b, 0.05)
+    assert abs(c1 + 1.66) < 0.01 and abs(c0 - 0.0007) < 5e-5
+
+
+def test_robust_ring_search_and_refinement_with_echoes():
+    # a speaker near a wall, seen from one side: the offset and the range trade off (ill-conditioned)
+    rng = np.random.default_rng(6)
+    t = np.linspace(0, np.pi, 100)
+    p = np.column_stack([3 + 2 * np.cos(t), 2.5 + 1.2 * np.sin(t)])
+    s = np.array([0.3, 2.37])
+    z = np.linalg.norm(p - s, axis=1) + 1.7 + rng.normal(0, 0.01, 100)
+    echo = rng.random(100) < 0.2
+    z[echo] += rng.uniform(0.5, 2.5, echo.sum())
+    basis = np.ones((100, 1))
+    lo, hi = np.array([-2.0, -2.0]), np.array([8.0, 7.0])
+    cells = ring_search(p, z, basis, lo, hi, 0.1, truncate_m=0.11)
+    assert np.linalg.norm(cells[0] - s) < 0.3  # the grid cell; the refinement does the rest
+    est, coef, _ = refine_ring(p, z, basis, cells[0], 0.11, lo, hi)
+    assert np.linalg.norm(est - s) < ROBUST_TOL_M and abs(coef[0] - 1.7) < ROBUST_TOL_M
+
+
+def test_constant_velocity_factor_is_the_second_difference():
+    ds, _ = make_dataset(SyntheticConfig(seed=14, odometry=False, known_speakers=3, duration_s=3.0))
+    problem = Problem(ds, build_rounds(ds, use_odometry=False), GraphConfig())
+    assert problem.constant_velocity
+    f = problem.velocity_factor(2)
+    t = problem.rounds.t_s
+    x = np.array([[0.1, 0.2], [0.15, 0.22], [0.21, 0.23]])
+    v = gtsam.Values()
+    for i in range(3):
+        v.insert(gtsam.symbol_shorthand.X(i), gtsam.Pose2(x[i, 0], x[i, 1], 0.0))
+    dv = (x[2] - x[1]) / (t[2] - t[1]) - (x[1] - x[0]) / (t[1] - t[0])
+    sigma = GraphConfig().motion_accel_mps2 * np.sqrt(0.5 * (t[2] - t[0]))
+    assert abs(f.error(v) - 0.5 * (dv ** 2).sum() / sigma ** 2) < 1e-9
+
+
+def test_snr_weighting_scales_sigma_by_amplitude_ratio():
+    ds, _ = make_dataset(SyntheticConfig(seed=15, duration_s=20.0, arrival_sigma_s=5e-6, known_speakers=2))
+    a = ds.arrivals
+    rng = np.random.default_rng(7)
+    low = rng.random(len(a)) < 0.25  # a quarter of the arrivals 12 dB weaker, and 4x noisier
+    a.snr_db = np.where(low, 8.0, 20.0)
+    a.t_s = a.t_s + low * rng.normal(0.0, 4 * 20e-6, len(a))
+    cfg = GraphConfig(snr_weighting=True)
+    problem = Problem(ds, build_rounds(ds), cfg)
+    expected = np.where(low, 10 ** (12 / 20), 1.0)  # median SNR 20 dB is the reference
+    assert np.allclose(problem.arrival_scale, expected)
+    spk, traj = _errors(ds, solve_batch(ds, {"graph": cfg}))
+    assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M

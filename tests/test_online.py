@@ -4,9 +4,9 @@ Tolerances (physical units):
 
 * online vs batch on the same (streamed) arrivals: every pose and every
   speaker within ``ONLINE_VS_BATCH_M`` = 1 cm (the issue's target), and iSAM2's
-  own last estimate (before the final batch polish) within ``ISAM2_ALONE_M`` = 2 cm
-  (``LAG_ALONE_M`` = 5 cm for a 10 s fixed lag, whose old poses are frozen while the
-  map still moves by ~3 cm on this short sample);
+  own last estimate (before the final batch polish) within ``ISAM2_ALONE_M`` = 1 cm
+  too (``LAG_ALONE_M`` = 5 cm for a 10 s fixed lag, whose old poses are frozen while
+  the map still moves by ~3 cm on this short sample);
 * after dropped blocks and a silent gap, the poses of the last
   ``RECOVER_SPAN_S`` = 5 s within ``RECOVERED_M`` = 2 cm of the undisturbed run
   (both then see the same audio; the undisturbed run is itself 1-5 cm from truth
@@ -43,7 +43,7 @@ from fgslam.tools.results import read_tum
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 ONLINE_VS_BATCH_M = 0.01
-ISAM2_ALONE_M = 0.02
+ISAM2_ALONE_M = 0.01
 LAG_ALONE_M = 0.05
 RECOVERED_M = 0.02
 RECOVER_SPAN_S = 5.0

@@ -7,11 +7,16 @@ through the frontend (``frontend.pipeline.detect``) and then both backends; no
 ground truth is used except to score. Printed per case: speaker error (median,
 max), trajectory RMSE (raw, and after rigid alignment), batch time, iSAM2
 update time (median, p95, max), and the largest iSAM2-vs-batch difference.
+To tell backend from frontend errors, the last column scores the frontend's
+arrivals against groundtruth/arrivals.csv (scoring only): the share of arrivals
+more than 10 cm (c x time) off, for the worst speaker.
 
 Scaling: synthetic arrivals (``fgslam.backend.synthetic``, 4 speakers, 0.1 s
-rounds) at 1k / 5k / 10k rounds: batch solve time (LM only, and whole run),
-iSAM2 update median / p95 / max, and the median update time of the first and
-the last 1000 updates (the per-update cost must not grow).
+rounds) at 1k / 5k / 10k rounds: batch solve time (initialisation, graph
+building, LM, whole call), and for full iSAM2 and the 30 s fixed-lag smoother
+the update median / p95 / max, the median update time of the first and the
+last 1000 updates (the per-update cost must not grow), and the largest
+iSAM2-vs-batch distance over every pose and speaker.
 
 Simulated datasets and their arrivals are cached in /tmp/fgslam-bench-cache.
 
@@ -100,8 +105,25 @@ def dataset(case: Case, duration_s: float):
     return ds, t_fe
 
 
+def arrival_errors_m(ds) -> np.ndarray:
+    """Frontend arrival minus true arrival (m, c x time) per frontend arrival; NaN where truth has none."""
+    fe, gt, J = ds.arrivals, ds.truth.arrivals, len(ds.speakers)
+    kg, kf = gt.round * J + gt.speaker, fe.round * J + fe.speaker
+    idx = np.minimum(np.searchsorted(kg, kf), len(kg) - 1)
+    ok = kg[idx] == kf
+    return np.where(ok, (fe.t_s - gt.t_s[idx]) * ds.speed_of_sound_mps, np.nan)
+
+
+def worst_share_off(ds, limit_m: float = 0.1) -> float:
+    """Largest per-speaker share of frontend arrivals more than ``limit_m`` off the truth (scoring only)."""
+    e = arrival_errors_m(ds)
+    return max(float(np.mean(np.abs(e[ds.arrivals.speaker == j]) > limit_m))
+               for j in np.unique(ds.arrivals.speaker))
+
+
 def run_case(case: Case, duration_s: float, truth_arrivals: bool = False) -> dict:
     ds, t_fe = dataset(case, duration_s)
+    fe_off = 0.0 if truth_arrivals else worst_share_off(ds)
     if truth_arrivals:  # diagnostic only: the backend on exact arrivals isolates it from the frontend
         ds.arrivals = ds.truth.arrivals
     cfg = {"graph": GraphConfig(estimate_latency=case.latency_ms > 0), "isam2": Isam2Config(progress=False)}
@@ -110,27 +132,45 @@ def run_case(case: Case, duration_s: float, truth_arrivals: bool = False) -> dic
     t_batch = time.perf_counter() - t0
     isam = solve_isam2(ds, cfg)
     mb, mi = compute_metrics(ds, batch), compute_metrics(ds, isam)
-    diff = max(float(np.linalg.norm(batch.position_m - isam.position_m, axis=1).max()),
-               max(float(np.linalg.norm(batch.speakers[s] - isam.speakers[s])) for s in batch.speakers
-                   if s in isam.speakers))
-    return {"case": case.name, "frontend_s": t_fe,
+    diff = _difference(batch, isam)
+    return {"case": case.name, "frontend_s": t_fe, "fe_off": fe_off,
             "spk_med": mb["speaker_error"]["median_m"], "spk_max": mb["speaker_error"]["max_m"],
             "rmse": mb["trajectory"]["rmse_m"], "rmse_al": mb["trajectory_aligned"]["rmse_m"],
             "i_spk_max": mi["speaker_error"]["max_m"], "i_rmse": mi["trajectory"]["rmse_m"],
             "batch_s": t_batch, "upd": isam.info["update_ms"], "diff": diff}
 
 
-def scaling(n_rounds: int) -> dict:
+#: iSAM2 modes of the scaling run: label -> [isam2] settings
+SCALING_MODES = {"lag 30 s": {"lag_s": 30.0}, "full": {"lag_s": 0.0}}
+
+
+def scaling(n_rounds: int) -> list[dict]:
+    """Batch and each iSAM2 mode on ``n_rounds`` synthetic rounds; one row per iSAM2 mode."""
     ds, _ = make_dataset(SyntheticConfig(seed=11, duration_s=n_rounds * 0.1 + 0.25, arrival_sigma_s=10e-6))
     t0 = time.perf_counter()
     batch = solve_batch(ds, {})
     t_batch = time.perf_counter() - t0
-    isam = solve_isam2(ds, {"isam2": Isam2Config(progress=False)})
-    mb, mi = compute_metrics(ds, batch), compute_metrics(ds, isam)
-    u = isam.info["update_ms"]
-    return {"rounds": batch.info["n_rounds"], "lm_s": batch.info["solve_s"], "batch_s": t_batch,
-            "rmse": mb["trajectory"]["rmse_m"], "i_rmse": mi["trajectory"]["rmse_m"], "upd": u,
-            "first_1k": u["median_per_1000"][0], "last_1k": u["median_per_1000"][-1]}
+    mb = compute_metrics(ds, batch)
+    b = batch.info
+    rows = []
+    for label, kw in SCALING_MODES.items():
+        isam = solve_isam2(ds, {"isam2": Isam2Config(progress=False, **kw)})
+        mi = compute_metrics(ds, isam)
+        u = isam.info["update_ms"]
+        rows.append({"rounds": b["n_rounds"], "mode": label, "init_s": b["init_s"], "build_s": b["build_s"],
+                     "lm_s": b["solve_s"], "marg_s": b["marginals_s"], "batch_s": t_batch,
+                     "rmse": mb["trajectory"]["rmse_m"], "i_rmse": mi["trajectory"]["rmse_m"],
+                     "diff": _difference(batch, isam), "upd": u,
+                     "cpu": isam.info["update_cpu_ms"],
+                     "first_1k": u["median_per_1000"][0], "last_1k": u["median_per_1000"][-1]})
+    return rows
+
+
+def _difference(batch, isam) -> float:
+    """Largest distance between the two estimates over every pose and speaker, m."""
+    return max(float(np.linalg.norm(batch.position_m - isam.position_m, axis=1).max()),
+               max(float(np.linalg.norm(batch.speakers[s] - isam.speakers[s])) for s in batch.speakers
+                   if s in isam.speakers))
 
 
 def main() -> None:
@@ -150,7 +190,7 @@ def main() -> None:
     if cases:
         print(f"backend benchmark, {source} ({args.duration_s:g} s recordings); {TARGETS}\n")
     head = (f"{'case':<32}{'spk med':>9}{'spk max':>9}{'RMSE':>8}{'RMSE al':>9}{'iS spk':>8}{'iS RMSE':>9}"
-            f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}")
+            f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}{'arr>10cm':>9}")
     if cases:
         print(head + "\n" + "-" * len(head))
     for case in cases:
@@ -158,8 +198,8 @@ def main() -> None:
         u = r["upd"]
         print(f"{r['case']:<32}{r['spk_med'] * 100:>7.2f}cm{r['spk_max'] * 100:>7.2f}cm{r['rmse'] * 100:>6.2f}cm"
               f"{r['rmse_al'] * 100:>7.2f}cm{r['i_spk_max'] * 100:>6.2f}cm{r['i_rmse'] * 100:>7.2f}cm"
-              f"{r['diff'] * 100:>6.2f}cm{r['batch_s']:>7.2f}s{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}",
-              flush=True)
+              f"{r['diff'] * 100:>6.2f}cm{r['batch_s']:>7.2f}s{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}"
+              f"{r['fe_off'] * 100:>8.0f}%", flush=True)
     if args.no_scaling:
         return
     if cases:
@@ -170,16 +210,24 @@ def main() -> None:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--no-cases"] + (["--quick"] if args.quick else [])
         subprocess.run(cmd, check=True)
         return
-    print("\nscaling (synthetic arrivals, 4 speakers, 10 us timing noise, odometry)")
-    head = (f"{'rounds':>8}{'LM':>8}{'batch':>8}{'RMSE':>8}{'iS RMSE':>9}{'upd med':>9}{'p95':>7}{'max':>7}"
+    print("\nscaling (synthetic arrivals, 4 speakers, 10 us timing noise, odometry); batch = whole call "
+          "(init + build + LM + marginals + residuals);\n|iS-b| = largest iSAM2-vs-batch distance over all poses and "
+          "speakers; "
+          "update times: wall clock, then CPU time of this process (the cost on a shared machine)")
+    head = (f"{'rounds':>8}{'init':>7}{'build':>7}{'LM':>7}{'marg':>7}{'batch':>8}{'RMSE':>8}  {'iSAM2':<10}"
+            f"{'iS RMSE':>8}"
+            f"{'|iS-b|':>8}{'upd med':>9}{'p95':>7}{'max':>7}{'first 1k':>10}{'last 1k':>9}{'CPU med':>9}{'p95':>7}"
             f"{'first 1k':>10}{'last 1k':>9}")
     print(head + "\n" + "-" * len(head))
     for n in ([1000] if args.quick else [1000, 5000, 10000]):
-        r = scaling(n)
-        u = r["upd"]
-        print(f"{r['rounds']:>8}{r['lm_s']:>7.2f}s{r['batch_s']:>7.2f}s{r['rmse'] * 100:>6.2f}cm"
-              f"{r['i_rmse'] * 100:>7.2f}cm{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}"
-              f"{r['first_1k']:>8.2f}ms{r['last_1k']:>7.2f}ms", flush=True)
+        for r in scaling(n):
+            u, c = r["upd"], r["cpu"]
+            print(f"{r['rounds']:>8}{r['init_s']:>6.2f}s{r['build_s']:>6.2f}s{r['lm_s']:>6.2f}s{r['marg_s']:>6.2f}s"
+                  f"{r['batch_s']:>7.2f}s"
+                  f"{r['rmse'] * 100:>6.2f}cm  {r['mode']:<10}{r['i_rmse'] * 100:>6.2f}cm{r['diff'] * 100:>6.2f}cm"
+                  f"{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}{r['first_1k']:>8.2f}ms{r['last_1k']:>7.2f}ms"
+                  f"{c['median']:>7.2f}ms{c['p95']:>7.2f}{c['median_per_1000'][0]:>8.2f}ms"
+                  f"{c['median_per_1000'][-1]:>7.2f}ms", flush=True)
 
 
 if __name__ == "__main__":

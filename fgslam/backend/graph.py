@@ -13,7 +13,9 @@ arrival. Factors (all C++, no Python callbacks):
 * emitter clock ``"stable"``: the offset's second difference is small (constant
   drift plus a random walk), a linear factor on ``B(i-2), B(i-1), B(i)``;
 * latency: ``C(i*J+j) - B(i) - D(j) = 0``, a tight linear factor;
-* motion: odometry ``BetweenFactor``s, or a random walk with a weak heading prior;
+* motion: odometry ``BetweenFactor``s; without odometry a random walk plus, by
+  default, a constant-velocity (white-noise-on-acceleration) factor on the
+  second difference of three consecutive positions, with the heading held;
 * frame: known speakers, the ``[start]`` prior, and gauge priors on ``X(0)`` for
   what neither fixes (the map frame is then the odometry frame).
 
@@ -47,7 +49,10 @@ class GraphConfig:
 
     range_sigma_m: float = 0.003
     robust: Literal["huber", "cauchy", "none"] = "cauchy"
-    robust_k: float = 2.0
+    robust_k: float = 1.0
+    noise_from_residuals: bool = True
+    snr_weighting: bool = False
+    max_range_sigma_m: float = 0.1
     clock: Literal["dataset", "stable", "unknown"] = "dataset"
     clock_sigma_m: float = 1e-4
     estimate_latency: bool = False
@@ -59,6 +64,8 @@ class GraphConfig:
     odometry_floor_m: float = 0.002
     odometry_floor_rad: float = 0.002
     motion_sigma_mps: float = 1.0
+    motion_model: Literal["constant_velocity", "random_walk"] = "constant_velocity"
+    motion_accel_mps2: float = 1.0
     min_speaker_arrivals: int = 10
     max_speaker_sigma_m: float = 1.0
     max_iterations: int = 100
@@ -67,13 +74,17 @@ class GraphConfig:
 
     def __post_init__(self) -> None:
         for name in ("range_sigma_m", "robust_k", "clock_sigma_m", "latency_prior_m", "odometry_floor_m",
-                     "odometry_floor_rad", "motion_sigma_mps", "max_speaker_sigma_m"):
+                     "odometry_floor_rad", "motion_sigma_mps", "motion_accel_mps2", "max_speaker_sigma_m",
+                     "max_range_sigma_m"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[graph] {name} = {getattr(self, name)!r}, expected a positive number")
         for name in ("odometry_sigma_per_m", "odometry_sigma_yaw_per_m"):
             v = getattr(self, name)
             if v is not None and v < 0:
                 raise ConfigError(f"[graph] {name} = {v!r}, expected a number >= 0")
+        if self.motion_model not in ("constant_velocity", "random_walk"):
+            raise ConfigError(f"[graph] motion_model = {self.motion_model!r}, expected 'constant_velocity' or "
+                              "'random_walk'")
         if self.max_iterations < 1 or self.min_speaker_arrivals < 1:
             raise ConfigError("[graph] max_iterations and min_speaker_arrivals must be at least 1")
 
@@ -130,7 +141,11 @@ class Problem:
         self.mark = np.zeros(len(rounds.range_m), bool)
         self.mark[self.m_idx] = True
         base = gtsam.noiseModel.Isotropic.Sigma(1, cfg.range_sigma_m)
-        self._range_noise = _robust(cfg, base)
+        #: range sigma of each speaker's arrivals (m): ``range_sigma_m``, or fitted by :meth:`refit_noise`
+        self.speaker_sigma_m = np.full(self.J, cfg.range_sigma_m)
+        #: per-arrival sigma factor (M,) from the frontend's SNR (1 without it), see :meth:`_snr_scale`
+        self.arrival_scale = self._snr_scale()
+        self._noise_cache: dict = {}
         #: the initial windows use Huber: convex, so a far-off start cannot let a speaker run away
         #: (a redescending kernel such as Cauchy gives far residuals almost no weight)
         self._range_noise_init = _robust(GraphConfig(robust="huber", robust_k=cfg.robust_k), base)
@@ -173,6 +188,36 @@ class Problem:
             y = on.sigma_yaw_per_m if on is not None and on.sigma_yaw_per_m is not None else 0.02
         return s, y
 
+    def _snr_scale(self) -> np.ndarray:
+        """Sigma factor of each arrival from its SNR against its speaker's median SNR, in [0.5, 4].
+
+        A matched filter's timing error scales with 1/sqrt(SNR) (amplitude ratio
+        10^(-dB/20)); at RT60 0.5 s / SNR 5 dB the quarter of arrivals with the lowest
+        SNR is 3-6x more often more than 3 cm off than the highest quarter. The
+        speaker's own median is the reference, so the per-speaker sigma keeps its
+        meaning. Opt-in (``[graph] snr_weighting = true``; measured mixed on the
+        benchmark, see docs/backend.md); 1 without ``snr_db``.
+        """
+        r = self.rounds
+        scale = np.ones(len(r.range_m))
+        if not self.cfg.snr_weighting or r.snr_db is None or not np.isfinite(r.snr_db).any():
+            return scale
+        for j in range(self.J):
+            sel = (r.speaker == j) & np.isfinite(r.snr_db)
+            if sel.any():
+                scale[sel] = 10.0 ** ((np.median(r.snr_db[sel]) - r.snr_db[sel]) / 20.0)
+        return np.clip(scale, 0.5, 4.0)
+
+    def range_noise(self, m: int, j: int):
+        """Robust noise model of arrival ``m`` (speaker ``j``): the speaker's sigma times the SNR factor."""
+        q = round(float(self.arrival_scale[m]), 2)  # 1 % steps: few distinct models to build
+        key = (j, q)
+        noise = self._noise_cache.get(key)
+        if noise is None:
+            noise = _robust(self.cfg, gtsam.noiseModel.Isotropic.Sigma(1, float(self.speaker_sigma_m[j]) * q))
+            self._noise_cache[key] = noise
+        return noise
+
     def bias_key(self, i: int, j: int) -> int:
         return C(i * self.J + j) if self.latency_free[j] else B(i)
 
@@ -196,6 +241,41 @@ class Problem:
         k = r.round_idx[m] - i0
         rot = rotation(st.yaw_rad[r.round_idx[m]], self.d)
         r.sensor_offset_m[m] = np.einsum("nji,nj->ni", rot, v[k] * r.dt_s[m][:, None])
+
+    def residuals(self, st: State, n: int | None = None) -> np.ndarray:
+        """Residuals ``|x + R off - s| + b + d - z`` (m) of the used arrivals ``m_idx`` (of the first ``n`` rounds)."""
+        r = self.rounds
+        m = self.m_idx if n is None else self.m_idx[r.round_idx[self.m_idx] < n]
+        i, j = r.round_idx[m], r.speaker[m]
+        rot = rotation(st.yaw_rad[i], self.d)
+        p = st.position_m[i] + np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
+        return np.linalg.norm(p - st.speakers_m[j], axis=1) + st.bias_m[i] + st.latency_m[j] - r.range_m[m]
+
+    def refit_noise(self, st: State, n: int | None = None) -> bool:
+        """Per-speaker range sigmas from the residuals at ``st`` (first ``n`` rounds); True when they changed.
+
+        The frontend's timing noise differs between speakers (distance, band,
+        reverberation) by an order of magnitude. Each speaker's sigma becomes
+        the robust scale (1.4826 x median absolute residual) of its arrivals,
+        between ``range_sigma_m`` and ``max_range_sigma_m``; the robust kernel
+        (``robust_k`` sigmas) widens with it. Off with ``noise_from_residuals = false``.
+        """
+        if not self.cfg.noise_from_residuals:
+            return False
+        m = self.m_idx if n is None else self.m_idx[self.rounds.round_idx[self.m_idx] < n]
+        res = np.abs(self.residuals(st, n)) / self.arrival_scale[m]  # in units of the speaker's sigma
+        spk = self.rounds.speaker[m]
+        sigma = self.speaker_sigma_m.copy()
+        for j in np.nonzero(self.active)[0]:
+            if np.sum(spk == j) >= self.cfg.min_speaker_arrivals:
+                sigma[j] = np.clip(1.4826 * np.median(res[spk == j]), self.cfg.range_sigma_m,
+                                   self.cfg.max_range_sigma_m)
+        changed = not np.allclose(sigma, self.speaker_sigma_m, rtol=0.05)
+        self.speaker_sigma_m = sigma
+        self._noise_cache = {}
+        log.info("range sigma per speaker from the residuals: %s mm",
+                 ", ".join(f"{self.ds.speakers[j].id} {1e3 * sigma[j]:.1f}" for j in np.nonzero(self.active)[0]))
+        return changed
 
     def start_position(self, st: State) -> np.ndarray:
         """Receiver position at the start prior's time in the frame of ``st``."""
@@ -281,7 +361,7 @@ class Problem:
         ``initial``: Huber kernel on the arrivals whatever the configuration (initial windows).
         """
         g = gtsam.NonlinearFactorGraph()
-        noise = self._range_noise_init if initial else self._range_noise
+        noise = self._range_noise_init
         r = self.rounds
         d3 = self.d == 3
         for i in range(i0, i1):
@@ -293,7 +373,8 @@ class Problem:
                 off = r.sensor_offset_m[m]
                 bts = (gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(*off)) if d3
                        else gtsam.Pose2(float(off[0]), float(off[1]), 0.0))
-                g.add(self._range_cls(X(i), L(j), self.bias_key(i, j), float(r.range_m[m]), noise, bts))
+                g.add(self._range_cls(X(i), L(j), self.bias_key(i, j), float(r.range_m[m]),
+                                      noise if initial else self.range_noise(m, j), bts))
                 if self.latency_free[j]:
                     g.add(self._linear([C(i * self.J + j), B(i), D(j)], [1.0, -1.0, -1.0], self._link_noise))
             # emitter clock: offset + drift with a small random walk of the drift
@@ -305,7 +386,40 @@ class Problem:
                                    gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
             if i >= 1:
                 g.add(self.motion_factor(i))
+            if i >= 2 and self.constant_velocity:
+                g.add(self.velocity_factor(i))
         return g
+
+    @property
+    def constant_velocity(self) -> bool:
+        """Without odometry, the constant-velocity factor is part of the motion model."""
+        return not self.has_odometry and self.cfg.motion_model == "constant_velocity"
+
+    def velocity_factor(self, i: int) -> gtsam.LinearContainerFactor:
+        """White noise on acceleration: ``(x_i - x_{i-1})/dt1 - (x_{i-1} - x_{i-2})/dt2 ~ N(0, q (dt1 + dt2)/2)``.
+
+        The positions' second difference is linear in the translations. The heading
+        is held (without odometry it is not observed), so the pose tangent at the
+        identity is the translation itself, and the factor is an exact linear
+        factor around identity poses: no Python callback in the optimiser.
+        """
+        r, d = self.rounds, self.d
+        dt1, dt2 = float(r.t_s[i] - r.t_s[i - 1]), float(r.t_s[i - 1] - r.t_s[i - 2])
+        keys = [X(i), X(i - 1), X(i - 2)]
+        for k in keys:
+            if k not in self._zero_keys:
+                self._zero.insert(k, gtsam.Pose2() if d == 2 else gtsam.Pose3())
+                self._zero_keys.add(k)
+        dim = 3 if d == 2 else 6
+        cols = slice(0, 2) if d == 2 else slice(3, 6)  # translation in the tangent (Pose2 x y t, Pose3 r t)
+        args: list = []
+        for k, a in zip(keys, (1 / dt1, -1 / dt1 - 1 / dt2, 1 / dt2)):
+            blk = np.zeros((d, dim))
+            blk[:, cols] = a * np.eye(d)
+            args += [k, blk]
+        sigma = self.cfg.motion_accel_mps2 * np.sqrt(0.5 * (dt1 + dt2))
+        return gtsam.LinearContainerFactor(
+            gtsam.JacobianFactor(*args, np.zeros(d), gtsam.noiseModel.Isotropic.Sigma(d, sigma)), self._zero)
 
     def motion_factor(self, i: int):
         """Odometry between X(i-1) and X(i), or a random walk without odometry."""
@@ -325,11 +439,12 @@ class Problem:
                 np.array([1e-3, 1e-3, sy, st, st, st])))
         dt = float(r.t_s[i] - r.t_s[i - 1])
         st = self.cfg.motion_sigma_mps * dt + self.cfg.odometry_floor_m
+        sy = TIGHT_SIGMA if self.constant_velocity else 1.0  # the velocity factor needs the heading held
         if self.d == 2:
             return gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([st, st, 1.0])))
+                np.array([st, st, sy])))
         return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([1e-3, 1e-3, 1.0, st, st, st])))
+            np.array([1e-3, 1e-3, sy, st, st, st])))
 
     def frame_factors(self, frame: Literal["map", "odometry"], st: State) -> gtsam.NonlinearFactorGraph:
         """Priors fixing the frame, the known speakers and the latency gauge.

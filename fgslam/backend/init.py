@@ -4,16 +4,18 @@ The graph needs a starting point near the solution. It is found from the data:
 
 1. a first window of rounds gets a trajectory: dead-reckoned odometry (in the
    odometry frame), or, without odometry, per-round multilateration from the
-   speakers with known positions;
-2. each unknown speaker is found by a grid search over the rings the window's
-   arrivals draw around that trajectory (the grid-map idea): at the true
-   position the residual ``z - |x - s|`` is the emission offset, which is a
+   speakers with known positions (a stable clock's offset line found by
+   consensus, the rounds before the first located one localised backwards);
+2. each unknown speaker is found by a robust grid search over the rings the
+   window's arrivals draw around that trajectory (the grid-map idea): at the
+   true position the residual ``z - |x - s|`` is the emission offset, which is a
    line in the round number (``"stable"`` clock) or shared with a reference
    speaker (``"unknown"`` clock, a nested search done as one matrix product);
 3. the window is solved as a graph in the odometry frame, then turned into
    the map frame by the rotation about z and translation that best map its
    known points (known speakers, start) onto their known positions -- this is
-   how the unknown initial heading is handled, in 2D and 3D;
+   how the unknown initial heading is handled, in 2D and 3D; the per-speaker
+   range noise is fitted from the solved window's residuals;
 4. later rounds are localised block by block (damped Gauss-Newton per round,
    predicted from the last estimate by odometry or constant velocity).
 """
@@ -68,7 +70,7 @@ def _distances(cells: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 
 def ring_search(p_m: np.ndarray, z_m: np.ndarray, basis: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                step_m: float) -> np.ndarray:
+                step_m: float, truncate_m: float | None = None) -> np.ndarray:
     """Grid cells ranked by how well the rings ``|p - s| = z - basis @ c`` meet in them.
 
     Parameters
@@ -81,11 +83,18 @@ def ring_search(p_m: np.ndarray, z_m: np.ndarray, basis: np.ndarray, lo: np.ndar
         The offset's model, e.g. ones (constant) or [1, k] (offset and drift).
     lo, hi : ndarray, (d,)
         Search box, m.
+    truncate_m : float, optional
+        Robust scoring: the offset model is fitted per cell from the median
+        residual, then twice by least squares on the residuals within
+        ``4 * truncate_m`` and ``truncate_m`` of it, and the score is the sum of
+        squared residuals truncated at ``truncate_m`` -- echoes (arrivals metres
+        late) would otherwise drag the least-squares offset and the score.
+        Default: plain least squares.
 
     Returns
     -------
     ndarray, (G, d)
-        Cells, best first (least squares residual of the offset model).
+        Cells, best first (residual of the offset model).
     """
     q, _ = np.linalg.qr(basis)
     cells = grid(lo, hi, step_m)
@@ -93,26 +102,75 @@ def ring_search(p_m: np.ndarray, z_m: np.ndarray, basis: np.ndarray, lo: np.ndar
     chunk = max(1, int(4e6 // max(len(z_m), 1)))
     for a in range(0, len(cells), chunk):
         e = z_m[None, :] - _distances(cells[a:a + chunk], p_m)
-        score[a:a + chunk] = (e ** 2).sum(1) - ((e @ q) ** 2).sum(1)
+        if truncate_m is None:
+            score[a:a + chunk] = (e ** 2).sum(1) - ((e @ q) ** 2).sum(1)
+            continue
+        e = e.astype(np.float32)  # micrometre precision at room ranges, half the memory traffic
+        fit = np.median(e, axis=1, keepdims=True)
+        nq = q.shape[1]
+        qq = (q[:, :, None] * q[:, None, :]).reshape(len(q), nq * nq).astype(np.float32)
+        for h in (4 * truncate_m, truncate_m):
+            w = (np.abs(e - fit) < h).astype(np.float32)
+            # weighted least squares of the offset model per cell: (q^T W q) c = q^T W e, as matrix products
+            a_mat = (w @ qq).reshape(-1, nq, nq).astype(float) + 1e-9 * np.eye(nq)
+            c = np.linalg.solve(a_mat, ((w * e) @ q)[..., None])[..., 0]
+            fit = (c @ q.T).astype(np.float32)
+        score[a:a + chunk] = np.minimum((e - fit) ** 2, truncate_m ** 2).sum(1)
     return cells[np.argsort(score)]
+
+
+def _robust_offset(basis: np.ndarray, e: np.ndarray, h: float) -> np.ndarray:
+    """Offset-model coefficients (q,) fitted to ``e`` from its median, then on the points within ``4h``, ``h``."""
+    fit = np.full(len(e), np.median(e))
+    c = np.zeros(basis.shape[1])
+    for width in (4 * h, h):
+        w = np.abs(e - fit) < width
+        if w.sum() < basis.shape[1]:
+            break
+        c = np.linalg.lstsq(basis[w], e[w], rcond=None)[0]
+        fit = basis @ c
+    return c
 
 
 def refine_ring(p_m: np.ndarray, z_m: np.ndarray, basis: np.ndarray, s0: np.ndarray, huber_m: float,
                 lo: np.ndarray, hi: np.ndarray, iterations: int = 20) -> tuple[np.ndarray, np.ndarray, float]:
-    """Robust Gauss-Newton on ``z = |p - s| + basis @ c`` from ``s0``, s kept in [lo, hi]: (s (d,), c (q,), cost)."""
+    """Robust Levenberg-Marquardt on ``z = |p - s| + basis @ c`` from ``s0``, s in [lo, hi]: (s (d,), c (q,), cost).
+
+    Started from a grid cell that is already near the solution, so the kernel
+    redescends (Cauchy with scale ``huber_m``, the name kept from the former
+    Huber kernel): echoes metres late get no say.
+    The cost is the sum of squared residuals truncated at ``huber_m``.
+    """
     s = s0.astype(float).copy()
-    c = np.linalg.lstsq(basis, z_m - np.linalg.norm(p_m - s, axis=1), rcond=None)[0]
+    c = _robust_offset(basis, z_m - np.linalg.norm(p_m - s, axis=1), huber_m)
+
+    def cost(s: np.ndarray, c: np.ndarray) -> float:
+        r = np.linalg.norm(p_m - s, axis=1) + basis @ c - z_m
+        return float(np.sum(np.log1p((r / huber_m) ** 2)))
+
+    lam = 1e-3
+    f = cost(s, c)
     for _ in range(iterations):
         diff = s - p_m
         dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-6)
         r = dist + basis @ c - z_m
-        w = np.sqrt(np.minimum(1.0, huber_m / np.maximum(np.abs(r), 1e-12)))
-        jac = np.hstack([diff / dist[:, None], basis]) * w[:, None]
-        step = np.linalg.lstsq(jac, -r * w, rcond=None)[0]
-        # trust region on the position (0.3 m per iteration), and the speaker stays near the search box
-        step[:len(s)] *= min(1.0, 0.3 / max(float(np.linalg.norm(step[:len(s)])), 1e-12))
-        s = np.clip(s + step[:len(s)], lo, hi)
-        c += step[len(s):]
+        w = 1.0 / (1.0 + (r / huber_m) ** 2)
+        jac = np.hstack([diff / dist[:, None], basis])
+        h = jac.T @ (w[:, None] * jac)
+        g = -jac.T @ (w * r)
+        # Levenberg-Marquardt: a weak speaker-offset direction (a speaker seen from one side) must not
+        # let the step run off; a step is kept only when the Cauchy cost falls
+        while True:
+            step = np.linalg.solve(h + lam * np.diag(np.diag(h) + 1e-9), g)
+            s_new = np.clip(s + step[:len(s)], lo, hi)
+            f_new = cost(s_new, c + step[len(s):])
+            if f_new <= f or lam > 1e6:
+                break
+            lam *= 10
+        if f_new > f:
+            break
+        s, c, f = s_new, c + step[len(s):], f_new
+        lam = max(lam / 10, 1e-6)
         if np.abs(step).max() < 1e-7:
             break
     r = np.linalg.norm(p_m - s, axis=1) + basis @ c - z_m
@@ -221,13 +279,17 @@ def _search_box(p: np.ndarray, margin: float, d: int) -> tuple[np.ndarray, np.nd
     return lo, hi
 
 
-def _find_speakers(problem: Problem, st: State, n: int, icfg: InitConfig, offset_known: bool) -> None:
+def _find_speakers(problem: Problem, st: State, n: int, icfg: InitConfig, offset_known: bool,
+                   located: np.ndarray | None = None) -> None:
     """Fill ``st.speakers_m`` (unknown, active speakers) and offsets/latencies of the first ``n`` rounds.
 
-    ``offset_known``: ``st.bias_m`` already holds per-round offsets (from multilateration).
+    ``offset_known``: ``st.bias_m`` already holds per-round offsets (from multilateration);
+    ``located`` (n,) bool: the rounds whose position is known (default: all).
     """
     r, d, J = problem.rounds, problem.d, problem.J
     m_all = np.nonzero(problem.mark & (r.round_idx < n))[0]
+    if located is not None:
+        m_all = m_all[located[r.round_idx[m_all]]]
     p_all = _sensor_positions(problem, st, m_all)
     step = icfg.grid_step_m * (2.0 if d == 3 else 1.0)
     lo, hi = _search_box(st.position_m[:n], icfg.search_margin_m, d)
@@ -249,13 +311,15 @@ def _find_speakers(problem: Problem, st: State, n: int, icfg: InitConfig, offset
         basis = (np.ones((len(m), 1)) if offset_known
                  else np.column_stack([np.ones(len(m)), (kk - kk.mean()) / max(np.ptp(kk), 1.0)]))
         sub = pick(np.arange(len(m)))
-        cells = ring_search(p[sub], z[sub], basis[sub], lo, hi, step)
+        cells = ring_search(p[sub], z[sub], basis[sub], lo, hi, step, truncate_m=huber)
         best = None
         for s0 in _distinct(cells[:200], 3 * step, 5):
             s, coef, cost = refine_ring(p, z, basis, s0, huber, lo - step, hi + step)
             if best is None or cost < best[2]:
                 best = (s, coef, cost)
         st.speakers_m[j] = best[0]
+        if offset_known and problem.latency_free[j]:
+            st.latency_m[j] = best[1][0]  # the constant left over against the reference's offsets
         log.info("init: speaker '%s' found at %s", problem.ds.speakers[j].id, np.round(best[0], 3))
     if not offset_known:
         _offsets_from_speakers(problem, st, n, m_all, p_all)
@@ -366,8 +430,18 @@ def initialize_window(problem: Problem, icfg: InitConfig) -> tuple[State, int]:
         # 4. into the map frame: rotation about z and translation from the known points
         st = to_map_frame(problem, st, n)
     else:
-        _multilaterate(problem, st, n, icfg)
-        _find_speakers(problem, st, n, icfg, offset_known=True)
+        # 1-2. the known speakers locate the rounds they are heard in (3+ in 2D, 4+ in 3D); the rest are
+        # found by the ring search from those rounds
+        for j, s in enumerate(problem.ds.speakers):
+            if s.position is not None:
+                st.speakers_m[j] = s.position
+        located = _multilaterate(problem, st, n, icfg)
+        _find_speakers(problem, st, n, icfg, offset_known=True, located=located)
+        # rounds before the first located one: localised backwards with every speaker (constant velocity)
+        first = int(np.argmax(located))
+        if first > 0:
+            log.info("init: rounds 0..%d located backwards from round %d", first - 1, first)
+            st = propagate_back(problem, st, first, icfg)
     for j, s in enumerate(problem.ds.speakers):
         if s.position is not None:
             st.speakers_m[j] = s.position
@@ -385,6 +459,8 @@ def initialize_window(problem: Problem, icfg: InitConfig) -> tuple[State, int]:
         res, _ = levenberg_marquardt(graph, problem.values(st, 0, n, True), cfg.max_iterations, cfg.relative_tol,
                                      lambda: problem.weak_priors(st, n, 10.0), "initial window (map frame)")
         st = _merge(problem.state(res, n, st), st, n)
+    # 7. per-speaker range noise from the window's residuals, for every factor built from here on
+    problem.refit_noise(st, n)
     return st, n
 
 
@@ -421,49 +497,98 @@ def to_map_frame(problem: Problem, st: State, n: int) -> State:
     return out
 
 
-def _multilaterate(problem: Problem, st: State, n: int, icfg: InitConfig) -> None:
-    """Positions and offsets of the first ``n`` rounds from the known speakers alone (no odometry)."""
+def line_ransac(k: np.ndarray, b_m: np.ndarray, tol_m: float) -> np.ndarray:
+    """The line ``b = c0 * k + c1`` through the most points within ``tol_m``, refit on them: (c0, c1).
+
+    Every pair of points proposes a line (all pairs, or a seeded sample of 20000 of
+    them); the per-round offsets of a multilateration contain mirror solutions and
+    echo-corrupted rounds, clustered in time, which pull an iteratively
+    re-weighted fit started from least squares away from the line.
+    """
+    n = len(k)
+    if n < 2:
+        return np.array([0.0, float(b_m[0]) if n else 0.0])
+    ia, ib = np.triu_indices(n, 1)
+    if len(ia) > 20000:
+        pick = np.random.default_rng(0).choice(len(ia), 20000, replace=False)
+        ia, ib = ia[pick], ib[pick]
+    ok = k[ib] != k[ia]
+    ia, ib = ia[ok], ib[ok]
+    slope = (b_m[ib] - b_m[ia]) / (k[ib] - k[ia])
+    icpt = b_m[ia] - slope * k[ia]
+    count = np.zeros(len(ia), int)
+    for a in range(0, len(ia), 2000):  # (pairs, points) in chunks
+        pred = slope[a:a + 2000, None] * k[None, :] + icpt[a:a + 2000, None]
+        count[a:a + 2000] = (np.abs(pred - b_m[None, :]) < tol_m).sum(1)
+    best = int(np.argmax(count))
+    inl = np.abs(slope[best] * k + icpt[best] - b_m) < tol_m
+    return np.polyfit(k[inl], b_m[inl], 1) if inl.sum() >= 2 else np.array([slope[best], icpt[best]])
+
+
+def _multilaterate(problem: Problem, st: State, n: int, icfg: InitConfig) -> np.ndarray:
+    """Positions and offsets of the first ``n`` rounds from the known speakers alone (no odometry).
+
+    Returns the (n,) mask of the rounds located; the others are interpolated.
+    """
     r, d = problem.rounds, problem.d
     known = np.nonzero(problem.known)[0]
     m = np.nonzero(problem.known[r.speaker] & (r.round_idx < n))[0]
     spk = np.array([problem.ds.speakers[j].position if problem.ds.speakers[j].position is not None
                     else np.zeros(d) for j in range(problem.J)])
     z = r.range_m[m]
+    s_m = spk[r.speaker[m]]
+    mi = r.round_idx[m]
     lo, hi = spk[known].min(0) - 1.0, spk[known].max(0) + 1.0
     starts = grid(lo, hi, max(float(np.max(hi - lo)) / 4, 0.5))
-    best_x = np.zeros((n, d))
-    best_b = np.zeros(n)
-    best_rms = np.full(n, np.inf)
     huber = 3 * problem.cfg.range_sigma_m
     big = np.full(n, 1e3)
-    for x0 in starts:
-        xs = np.repeat(x0[None], n, 0)
-        b0 = np.zeros(n)
-        # offset of each round from the start point's ranges, then joint refinement
-        e = z - np.linalg.norm(x0 - spk[r.speaker[m]], axis=1)
-        cnt = np.bincount(r.round_idx[m], minlength=n)
-        b0 = np.bincount(r.round_idx[m], weights=e, minlength=n) / np.maximum(cnt, 1)
-        x, b, rms = localize(np.zeros((len(m), d)), r.round_idx[m], z, spk[r.speaker[m]], xs, b0, big, big,
-                             huber, problem.cfg.range_sigma_m, iterations=30)
-        better = rms < best_rms
-        best_x[better], best_b[better], best_rms[better] = x[better], b[better], rms[better]
-    cnt = np.bincount(r.round_idx[m], minlength=n)
+    cnt = np.bincount(mi, minlength=n)
+
+    def multistart(b_prior: np.ndarray | None, sigma_b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every round from every start point; the best (lowest robust RMS) solution per round."""
+        best_x, best_b, best_rms = np.zeros((n, d)), np.zeros(n), np.full(n, np.inf)
+        for x0 in starts:
+            xs = np.repeat(x0[None], n, 0)
+            if b_prior is None:  # offset of each round from the start point's ranges
+                e = z - np.linalg.norm(x0 - s_m, axis=1)
+                b0 = np.bincount(mi, weights=e, minlength=n) / np.maximum(cnt, 1)
+            else:
+                b0 = b_prior
+            x, b, rms = localize(np.zeros((len(m), d)), mi, z, s_m, xs, b0, big, sigma_b, huber,
+                                 problem.cfg.range_sigma_m, iterations=30)
+            better = rms < best_rms
+            best_x[better], best_b[better], best_rms[better] = x[better], b[better], rms[better]
+        return best_x, best_b, best_rms
+
+    best_x, best_b, best_rms = multistart(None, big)
     ok = (best_rms < 0.1) & (cnt >= d + 1)
     if problem.clock == "stable" and ok.sum() >= 3:
-        # a stable clock makes the offsets a line in k: fit it robustly, then locate every round again
-        # with its offset held to the line, which leaves redundancy to reject echo-corrupted rounds
+        # a stable clock makes the offsets a line in k: find it by consensus (mirror solutions and echoes
+        # give wrong offsets), refine it robustly, then locate every round again with its offset held to
+        # the line, which leaves redundancy to reject echo-corrupted rounds
         kk = r.k[:n].astype(float)
-        w = ok.astype(float)
+        coef = line_ransac(kk[ok], best_b[ok], max(0.05, 10 * problem.cfg.range_sigma_m))
+        w = ok * (np.abs(best_b - np.polyval(coef, kk)) < 0.05)
         for _ in range(10):
-            coef = np.polyfit(kk[w > 0], best_b[w > 0], 1, w=np.sqrt(w[w > 0]))
             res = np.abs(best_b - np.polyval(coef, kk))
-            scale = max(1.4826 * np.median(res[ok]), problem.cfg.range_sigma_m)
-            w = ok * np.minimum(1.0, 2 * scale / np.maximum(res, 1e-12))
+            scale = max(1.4826 * np.median(res[w > 0]), problem.cfg.range_sigma_m)
+            w = ok * np.minimum(1.0, 2 * scale / np.maximum(res, 1e-12)) * (res < 10 * scale)
+            coef = np.polyfit(kk[w > 0], best_b[w > 0], 1, w=np.sqrt(w[w > 0]))
         b_line = np.polyval(coef, kk)
-        x, b, rms = localize(np.zeros((len(m), d)), r.round_idx[m], z, spk[r.speaker[m]], best_x, b_line, big,
-                             np.full(n, 3 * scale), huber, problem.cfg.range_sigma_m, iterations=30)
-        best_x, best_b = x, b
-        ok = (cnt >= d) & (rms < max(3 * huber, 3 * scale))
+        best_x, best_b, rms = multistart(b_line, np.full(n, 3 * scale))
+        # with the offset known, d + 1 arrivals are redundant; d arrivals leave a mirror ambiguity that the
+        # path of the redundant rounds resolves
+        tol = max(3 * huber, 3 * scale)
+        ok = (cnt >= d + 1) & (rms < tol) & (np.abs(best_b - b_line) < tol)
+        if ok.sum() >= 2:
+            idx = np.arange(n)
+            path = np.column_stack([np.interp(idx, idx[ok], best_x[ok, a]) for a in range(d)])
+            amb = ~ok & (cnt >= d)
+            x, b, rms = localize(np.zeros((len(m), d)), mi, z, s_m, path, b_line, np.full(n, 0.3),
+                                 np.full(n, 3 * scale), huber, problem.cfg.range_sigma_m, iterations=30)
+            near = amb & (rms < tol) & (np.abs(b - b_line) < tol) & (np.linalg.norm(x - path, axis=1) < 0.5)
+            best_x[near], best_b[near] = x[near], b[near]
+            ok |= near
     if ok.sum() < max(3, n // 4):
         raise SolverError(f"initialisation: only {int(ok.sum())} of the first {n} rounds could be located from "
                           f"the {len(known)} known speakers; add odometry.csv or known speaker positions")
@@ -472,61 +597,73 @@ def _multilaterate(problem: Problem, st: State, n: int, icfg: InitConfig) -> Non
         st.position_m[:n, a] = np.interp(idx, idx[ok], best_x[ok, a])
     st.bias_m[:n] = np.interp(idx, idx[ok], best_b[ok])
     log.info("init: %d of %d window rounds located from %d known speakers", int(ok.sum()), n, len(known))
+    return ok
 
 
 def propagate(problem: Problem, st: State, n0: int, icfg: InitConfig, n1: int | None = None) -> State:
     """Initial values for rounds n0..n1 (default: all) from the solved first ``n0`` rounds, block by block."""
-    r, d = problem.rounds, problem.d
-    K = len(r) if n1 is None else n1
+    K = len(problem.rounds) if n1 is None else n1
     st = st.copy()
+    for i0 in range(n0, K, icfg.block_rounds):
+        _localize_block(problem, st, np.arange(i0, min(K, i0 + icfg.block_rounds)), i0 - 1)
+    return st
+
+
+def propagate_back(problem: Problem, st: State, n0: int, icfg: InitConfig) -> State:
+    """Initial values for rounds 0..n0-1 from the solved rounds from ``n0`` on, block by block backwards."""
+    st = st.copy()
+    for i1 in range(n0, 0, -icfg.block_rounds):
+        _localize_block(problem, st, np.arange(max(0, i1 - icfg.block_rounds), i1), i1)
+    return st
+
+
+def _localize_block(problem: Problem, st: State, idx: np.ndarray, last: int) -> None:
+    """Rounds ``idx`` of ``st`` predicted from round ``last`` (before or after them) and localised."""
+    r, d = problem.rounds, problem.d
     cfg = problem.cfg
     huber = 3 * cfg.range_sigma_m
     lat = st.latency_m
-    for i0 in range(n0, K, icfg.block_rounds):
-        i1 = min(K, i0 + icfg.block_rounds)
-        last = i0 - 1
-        idx = np.arange(i0, i1)
-        # predict positions: odometry increments from the last estimate, or constant velocity
-        if problem.has_odometry:
-            rot_o = rotation(np.array([r.odo_yaw_rad[last]]), d)[0]
-            body = (r.odo_position_m[idx] - r.odo_position_m[last]) @ rot_o
-            rot_e = rotation(np.array([st.yaw_rad[last]]), d)[0]
-            x_pred = st.position_m[last] + body @ rot_e.T
-            st.yaw_rad[idx] = st.yaw_rad[last] + r.odo_yaw_rad[idx] - r.odo_yaw_rad[last]
-            path = np.linalg.norm(body, axis=1)
-            sig_x = 0.05 + problem.odo_sigma_per_m * path + 0.5 * problem.odo_sigma_yaw_per_m * path ** 2
-        else:
-            j0 = max(0, last - 5)
-            dt_hist = r.t_s[last] - r.t_s[j0]
-            v = (st.position_m[last] - st.position_m[j0]) / dt_hist if dt_hist > 0 else np.zeros(d)
-            dt = r.t_s[idx] - r.t_s[last]
-            x_pred = st.position_m[last] + dt[:, None] * v
-            st.yaw_rad[idx] = st.yaw_rad[last]
-            sig_x = 0.1 + cfg.motion_sigma_mps * dt
-        # predict offsets: line through the recent offsets (stable clock), or free
-        if problem.clock == "stable":
-            h = np.arange(max(0, last - 30), last + 1)
-            kk = r.k[h].astype(float)
-            coef = np.polyfit(kk, st.bias_m[h], 1) if len(h) >= 2 else np.array([0.0, st.bias_m[last]])
-            b_pred = np.polyval(coef, r.k[idx].astype(float))
-            sig_b = 0.03 + 0.001 * (r.k[idx] - r.k[last])  # loose: the arrivals fix b, the line only guides
-        else:
-            b_pred = np.full(len(idx), st.bias_m[last])
-            sig_b = np.full(len(idx), 1e3)
-        m = np.nonzero(problem.mark & (r.round_idx >= i0) & (r.round_idx < i1))[0]
-        mi = r.round_idx[m] - i0
-        rot = rotation(st.yaw_rad[r.round_idx[m]], d)
-        off = np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
-        sig_b = np.asarray(sig_b, float)
-        x, b, _ = localize(off, mi, r.range_m[m] - lat[r.speaker[m]], st.speakers_m[r.speaker[m]], x_pred,
-                           b_pred, sig_x, sig_b, huber, cfg.range_sigma_m)
-        if problem.has_odometry:
-            # heading: the rotation that maps this block's odometry path onto the localised one (the
-            # odometry heading drifts, and ranges to point speakers do not observe yaw directly)
-            src = np.vstack([r.odo_position_m[last], r.odo_position_m[idx]])
-            dst = np.vstack([st.position_m[last], x])
-            if np.linalg.norm(np.diff(src[:, :2], axis=0), axis=1).sum() > 0.3:
-                theta, _ = align_yaw(src, dst)
-                st.yaw_rad[idx] = r.odo_yaw_rad[idx] + theta
-        st.position_m[idx], st.bias_m[idx] = x, b
-    return st
+    back = last > idx[-1]  # predicting backwards in time: the history lies after ``last``
+    # predict positions: odometry increments from the last estimate, or constant velocity
+    if problem.has_odometry:
+        rot_o = rotation(np.array([r.odo_yaw_rad[last]]), d)[0]
+        body = (r.odo_position_m[idx] - r.odo_position_m[last]) @ rot_o
+        rot_e = rotation(np.array([st.yaw_rad[last]]), d)[0]
+        x_pred = st.position_m[last] + body @ rot_e.T
+        st.yaw_rad[idx] = st.yaw_rad[last] + r.odo_yaw_rad[idx] - r.odo_yaw_rad[last]
+        path = np.linalg.norm(body, axis=1)
+        sig_x = 0.05 + problem.odo_sigma_per_m * path + 0.5 * problem.odo_sigma_yaw_per_m * path ** 2
+    else:
+        j0 = min(len(r) - 1, last + 5) if back else max(0, last - 5)
+        dt_hist = r.t_s[last] - r.t_s[j0]
+        v = (st.position_m[last] - st.position_m[j0]) / dt_hist if dt_hist != 0 else np.zeros(d)
+        dt = r.t_s[idx] - r.t_s[last]
+        x_pred = st.position_m[last] + dt[:, None] * v
+        st.yaw_rad[idx] = st.yaw_rad[last]
+        sig_x = 0.1 + cfg.motion_sigma_mps * np.abs(dt)
+    # predict offsets: line through the recent offsets (stable clock), or free
+    if problem.clock == "stable":
+        h = np.arange(last, min(len(r), last + 31)) if back else np.arange(max(0, last - 30), last + 1)
+        kk = r.k[h].astype(float)
+        coef = np.polyfit(kk, st.bias_m[h], 1) if len(h) >= 2 else np.array([0.0, st.bias_m[last]])
+        b_pred = np.polyval(coef, r.k[idx].astype(float))
+        sig_b = 0.03 + 0.001 * np.abs(r.k[idx] - r.k[last])  # loose: the arrivals fix b, the line only guides
+    else:
+        b_pred = np.full(len(idx), st.bias_m[last])
+        sig_b = np.full(len(idx), 1e3)
+    m = np.nonzero(problem.mark & (r.round_idx >= idx[0]) & (r.round_idx <= idx[-1]))[0]
+    mi = r.round_idx[m] - idx[0]
+    rot = rotation(st.yaw_rad[r.round_idx[m]], d)
+    off = np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
+    sig_b = np.asarray(sig_b, float)
+    x, b, _ = localize(off, mi, r.range_m[m] - lat[r.speaker[m]], st.speakers_m[r.speaker[m]], x_pred,
+                       b_pred, sig_x, sig_b, huber, cfg.range_sigma_m)
+    if problem.has_odometry:
+        # heading: the rotation that maps this block's odometry path onto the localised one (the
+        # odometry heading drifts, and ranges to point speakers do not observe yaw directly)
+        src = np.vstack([r.odo_position_m[last], r.odo_position_m[idx]])
+        dst = np.vstack([st.position_m[last], x])
+        if np.linalg.norm(np.diff(src[:, :2], axis=0), axis=1).sum() > 0.3:
+            theta, _ = align_yaw(src, dst)
+            st.yaw_rad[idx] = r.odo_yaw_rad[idx] + theta
+    st.position_m[idx], st.bias_m[idx] = x, b

@@ -44,6 +44,8 @@ class Rounds:
         body frame of the pose (zero without odometry), m.
     n_speakers : int
     dimension : int
+    snr_db : ndarray, (M,) or None
+        The frontend's SNR of each arrival, dB, where the arrivals carry one.
     """
 
     k: np.ndarray
@@ -57,6 +59,7 @@ class Rounds:
     sensor_offset_m: np.ndarray
     n_speakers: int
     dimension: int
+    snr_db: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.k)
@@ -127,7 +130,8 @@ def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:
         offset = np.einsum("nji,nj->ni", rot, p_arr - odo_pos[round_idx])
     return Rounds(k=k, t_s=t_pose, round_idx=round_idx, speaker=arr.speaker.astype(np.int64), range_m=range_m,
                   dt_s=dt, odo_position_m=odo_pos, odo_yaw_rad=odo_yaw, sensor_offset_m=offset,
-                  n_speakers=len(ds.speakers), dimension=d)
+                  n_speakers=len(ds.speakers), dimension=d,
+                  snr_db=None if arr.snr_db is None else np.asarray(arr.snr_db, float))
 
 
 def subset(rounds: Rounds, n: int) -> Rounds:
@@ -138,4 +142,4 @@ def subset(rounds: Rounds, n: int) -> Rounds:
                   odo_position_m=None if rounds.odo_position_m is None else rounds.odo_position_m[:n],
                   odo_yaw_rad=None if rounds.odo_yaw_rad is None else rounds.odo_yaw_rad[:n],
                   sensor_offset_m=rounds.sensor_offset_m[m], n_speakers=rounds.n_speakers,
-                  dimension=rounds.dimension)
+                  dimension=rounds.dimension, snr_db=None if rounds.snr_db is None else rounds.snr_db[m])

@@ -15,8 +15,11 @@ log = logging.getLogger(__name__)
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
                         relative_tol: float,
                         fallback: Callable[[], gtsam.NonlinearFactorGraph] | None = None,
-                        what: str = "batch solve") -> tuple[gtsam.Values, dict]:
+                        what: str = "batch solve",
+                        ordering: gtsam.Ordering | None = None) -> tuple[gtsam.Values, dict]:
     """Optimise ``graph`` from ``values``; on an indeterminate system retry with ``fallback()`` priors added.
+
+    ``ordering``: the elimination ordering (default: COLAMD, computed anew by every call).
 
     Returns
     -------
@@ -33,6 +36,8 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(relative_tol)
     params.setAbsoluteErrorTol(1e-9)
+    if ordering is not None:
+        params.setOrdering(ordering)
     info = {"recovered": False}
     for attempt in range(2):
         try:

@@ -10,45 +10,23 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, L, X
+from gtsam.symbol_shorthand import L, X
 from tqdm import tqdm
 
 from fgslam.backend.graph import GraphConfig, Problem, State
 from fgslam.backend.init import InitConfig, initialize_window, propagate
+from fgslam.backend.isam2 import Isam2Config, Isam2Tracker
 from fgslam.backend.measurements import build_rounds, rotation
 from fgslam.backend.optimize import levenberg_marquardt
-from fgslam.errors import ConfigError, SolverError
+from fgslam.errors import SolverError
 from fgslam.estimate import Estimate
 from fgslam.tools.dataset import Dataset
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class Isam2Config:
-    """Section ``[isam2]``: the incremental solver (one update per round after a batch bootstrap)."""
-
-    bootstrap_rounds: int = 0
-    relinearize_threshold: float = 0.01
-    relinearize_threshold_rad: float = 0.05
-    relinearize_threshold_global: float = 0.05
-    relinearize_skip: int = 1
-    final_iterations: int = 3
-    final_relinearizations: int = 0
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        if (self.bootstrap_rounds < 0 or self.relinearize_skip < 1 or self.final_iterations < 0
-                or self.final_relinearizations < 0):
-            raise ConfigError("[isam2] bootstrap_rounds and final_iterations must be >= 0, relinearize_skip >= 1")
-        for name in ("relinearize_threshold", "relinearize_threshold_rad", "relinearize_threshold_global"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"[isam2] {name} = {getattr(self, name)!r}, expected > 0")
 
 
 #: config sections of the round-model backends: name -> dataclass
@@ -87,29 +65,55 @@ def solve_batch(ds: Dataset, config: dict[str, Any]) -> Estimate:
     K = len(problem.rounds)
     # one graph over every round, solved from the propagated initial values
     t1 = time.perf_counter()
-    graph = problem.round_factors(0, K)
-    graph.push_back(problem.frame_factors("map", st))
     values = problem.values(st, 0, K, True)
+    ordering = round_ordering(problem, values)
     t_build = time.perf_counter() - t1
     t2 = time.perf_counter()
+    graph, result, final, info = batch_refine(problem, st, values, gcfg, ordering)
+    t_graphs = info.pop("build_s")
+    t_solve = time.perf_counter() - t2 - t_graphs
+    t3 = time.perf_counter()
+    marg = _marginals(problem, graph, result, K, ordering)
+    info.update({"backend": "batch", "init_s": t_init, "build_s": t_build + t_graphs, "solve_s": t_solve,
+                 "marginals_s": time.perf_counter() - t3, "window_rounds": n})
+    return estimate_from_state(problem, final, marg, info)
+
+
+def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: GraphConfig,
+                 ordering: gtsam.Ordering | None = None
+                 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, State, dict]:
+    """The batch solve of every round from ``values``: LM, then the noise refit and solve again.
+
+    ``frame`` is the state whose first pose fixes the gauge (:meth:`Problem.frame_factors`).
+    After the first solve, each speaker's range sigma is refitted from the
+    residuals and, without odometry, the motion within each round is taken from
+    the solved track (constant velocity); when that changes the model, LM runs
+    again. Returns the final graph, the solution, it as a :class:`State`, and the LM info
+    (with ``build_s``, the time spent building graphs).
+    """
+    K = len(problem.rounds)
+    tb = time.perf_counter()
+    graph = problem.round_factors(0, K)
+    graph.push_back(problem.frame_factors("map", frame))
+    t_build = time.perf_counter() - tb
     result, info = levenberg_marquardt(graph, values, gcfg.max_iterations, gcfg.relative_tol,
-                                       lambda: problem.weak_priors(st, K, 10.0), "batch solve")
-    final = problem.state(result, K, st)
-    if not problem.has_odometry:
-        # the motion within each round from the solved track (constant velocity), then solve again
+                                       lambda: problem.weak_priors(frame, K, 10.0), "batch solve", ordering)
+    final = problem.state(result, K, frame)
+    if problem.refit_noise(final) or not problem.has_odometry:
+        # per-speaker noise from the residuals, and without odometry the motion within each round from
+        # the solved track (constant velocity); then solve again
         problem.velocity_offsets(final, 0, K)
+        tb = time.perf_counter()
         graph = problem.round_factors(0, K)
-        graph.push_back(problem.frame_factors("map", st))
+        graph.push_back(problem.frame_factors("map", frame))
+        t_build += time.perf_counter() - tb
         result, info2 = levenberg_marquardt(graph, result, gcfg.max_iterations, gcfg.relative_tol,
-                                            lambda: problem.weak_priors(final, K, 10.0), "batch solve")
+                                            lambda: problem.weak_priors(final, K, 10.0), "batch solve", ordering)
         info["iterations"] += info2["iterations"]
         info["error_final"] = info2["error_final"]
-        final = problem.state(result, K, st)
-    t_solve = time.perf_counter() - t2
-    marg = _marginals(problem, graph, result, K)
-    info.update({"backend": "batch", "init_s": t_init, "build_s": t_build, "solve_s": t_solve,
-                 "window_rounds": n})
-    return estimate_from_state(problem, final, marg, info)
+        final = problem.state(result, K, frame)
+    info["build_s"] = t_build
+    return graph, result, final, info
 
 
 def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
@@ -118,7 +122,7 @@ def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
     Parameters
     ----------
     config : dict
-        Sections ``"graph"``, ``"init"``, ``"isam2"`` (:class:`Isam2Config`).
+        Sections ``"graph"``, ``"init"``, ``"isam2"`` (:class:`Isam2Config`; ``lag_s > 0``: fixed-lag smoother).
     """
     gcfg, icfg, acfg = _sections(config)
     t0 = time.perf_counter()
@@ -130,152 +134,58 @@ def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
         st = propagate(problem, st, n, icfg, m)
         n = m
     t_init = time.perf_counter() - t0
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(relinearize_thresholds(problem.d, acfg))
-    params.relinearizeSkip = acfg.relinearize_skip
-    # bootstrap: the first rounds as one batch problem
-    graph_all = problem.round_factors(0, n)
-    graph_all.push_back(problem.frame_factors("map", st))
-    values = problem.values(st, 0, n, True)
-    if n > 0:  # the window again with the configured kernel (the initial windows use Huber)
-        values, _ = levenberg_marquardt(graph_all, values, gcfg.max_iterations, gcfg.relative_tol,
-                                        lambda: problem.weak_priors(st, n, 10.0), "iSAM2 bootstrap")
-    isam = start_isam2(params, graph_all, values, lambda: problem.weak_priors(st, n, 10.0))
-    update_ms: list[float] = []
-    predict_ms: list[float] = []
-    rebootstraps = 0
-    one = InitConfig(**{**icfg.__dict__, "block_rounds": 1})
+    # bootstrap: the first rounds as one batch problem, then one iSAM2 update per round
+    tracker = Isam2Tracker(problem, gcfg, icfg, acfg)
+    tracker.bootstrap(st, n)
     steps = range(n, K)
     for i in (tqdm(steps, desc="iSAM2", unit="round", leave=False) if acfg.progress else steps):
-        # predict round i from the latest estimate (odometry or constant velocity, then local multilateration)
-        tp = time.perf_counter()
-        st = propagate(problem, st, i, one, i + 1)
-        problem.velocity_offsets(st, i, i + 1)
-        g = problem.round_factors(i, i + 1)
-        v = problem.values(st, i, i + 1, False)
-        predict_ms.append(1e3 * (time.perf_counter() - tp))
-        tu = time.perf_counter()
-        try:
-            isam.update(g, v)
-        except RuntimeError as exc:
-            # indeterminate or diverged: re-bootstrap from a batch solve of everything so far
-            rebootstraps += 1
-            log.warning("iSAM2 update of round %d failed (%s); re-bootstrapping with a batch solve", i,
-                        " ".join(str(exc).split())[:100])
-            graph_all.push_back(g)
-            cur = isam.calculateEstimate()
-            for key in v.keys():
-                if not cur.exists(key):  # a failed update may already hold some of the new variables
-                    cur.insert(key, v.atPose2(key) if problem.d == 2 and gtsam.Symbol(key).chr() == ord("x")
-                               else v.atPose3(key) if gtsam.Symbol(key).chr() == ord("x") else v.atDouble(key))
-            cur, _ = levenberg_marquardt(graph_all, cur, gcfg.max_iterations, gcfg.relative_tol,
-                                         lambda: problem.weak_priors(problem.state(cur, i + 1, st), i + 1, 10.0),
-                                         "iSAM2 re-bootstrap")
-            isam = start_isam2(params, graph_all, cur,
-                                lambda: problem.weak_priors(problem.state(cur, i + 1, st), i + 1, 10.0))
-        else:
-            graph_all.push_back(g)
-        update_ms.append(1e3 * (time.perf_counter() - tu))
-        # keep the latest pose and offset for the next prediction
-        read_round(problem, isam, st, i)
-    # final iterations relinearise everything once more: the incremental thresholds leave weakly
-    # observed directions (the frame's rotation about a single known speaker) slightly behind
-    for _ in range(acfg.final_iterations):
-        isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
-    result = isam.calculateBestEstimate()  # full back-substitution, no wildfire threshold
-    for _ in range(acfg.final_relinearizations):
-        # the incremental thresholds leave a stale linearisation (robust weights, weak directions):
-        # relinearise every factor at the estimate and take one Gauss-Newton step
-        isam = gtsam.ISAM2(params)
-        isam.update(graph_all, result)
-        result = isam.calculateBestEstimate()
-    final = problem.state(result, K, st)
-    marg = {}
-    for j in np.nonzero(problem.active)[0]:
-        try:
-            marg[int(j)] = np.sqrt(np.diag(isam.marginalCovariance(L(int(j)))))
-        except RuntimeError:
-            pass
-    info = {"backend": "isam2", "init_s": t_init, "bootstrap_rounds": n, "rebootstraps": rebootstraps,
-            **update_stats(update_ms),
-            "predict_ms_median": float(np.median(predict_ms)) if predict_ms else 0.0,
-            "error_final": graph_all.error(result)}
+        tracker.add_round(i)
+    # final iterations: the incremental thresholds leave weakly observed directions slightly behind
+    result = tracker.finish()
+    final = problem.state(result, K, tracker.st)
+    info = {"backend": "isam2", "init_s": t_init, **tracker.info(),
+            "error_final": tracker.graph_all.error(result)}
     if gcfg.pose_covariance:
-        info["pose_sigma_m"] = [np.sqrt(np.diag(isam.marginalCovariance(X(i))))[-problem.d:].tolist()
-                                for i in range(K)]
-    return estimate_from_state(problem, final, marg, info)
+        if acfg.lag_s > 0:
+            log.warning("[graph] pose_covariance: iSAM2 gives pose sigmas only without a lag ([isam2] lag_s = 0)")
+        else:
+            info["pose_sigma_m"] = tracker.pose_sigmas()
+    return estimate_from_state(problem, final, tracker.speaker_sigmas(), info)
 
 
-def update_stats(update_ms: list[float]) -> dict:
-    """``info`` entries for per-round iSAM2 update times (ms): summary, growth, and every update (s).
+def round_ordering(problem: Problem, values: gtsam.Values) -> gtsam.Ordering:
+    """Elimination ordering: the rounds in time order (pose, offset, combined offsets), then the globals.
 
-    Without any update (the bootstrap covered every round) the summary is empty, not zeros.
+    The graph is a chain of rounds that all see the same few speakers, so this
+    ordering keeps every separator to the next round and the globals, and the
+    speakers end in the root clique (their marginals are then cheap). COLAMD
+    finds the same fill but costs 0.9 s per LM call at 10k rounds.
     """
-    u = np.asarray(update_ms, dtype=float)
-    if len(u) == 0:
-        return {"update_ms": {"n": 0}, "update_times_s": []}
-    return {"update_ms": {"median": float(np.median(u)), "p95": float(np.percentile(u, 95)), "max": float(u.max()),
-                          "n": len(u),
-                          # cost growth: median per-update time of each block of 1000 updates
-                          "median_per_1000": [float(np.median(u[a:a + 1000])) for a in range(0, len(u), 1000)]},
-            # every update, in s, for the report's update-time plot
-            "update_times_s": [round(x * 1e-3, 7) for x in u]}
+    def rank(key: int) -> tuple:
+        sym = gtsam.Symbol(key)
+        c, idx = chr(sym.chr()), sym.index()
+        if c in "xbc":
+            return 0, idx // problem.J if c == "c" else idx, "xbc".index(c), idx
+        return 1, 0, 0, key
+
+    ordering = gtsam.Ordering()
+    for key in sorted(values.keys(), key=rank):
+        ordering.push_back(key)
+    return ordering
 
 
-def relinearize_thresholds(d: int, acfg: Isam2Config) -> gtsam.ISAM2ThresholdMap:
-    """Relinearisation thresholds per variable type.
+def _marginals(problem: Problem, graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, K: int,
+               ordering: gtsam.Ordering) -> dict:
+    """Marginal sigmas of the speakers (and with ``pose_covariance`` of the poses) at ``result``."""
+    def eliminate(g: gtsam.NonlinearFactorGraph):
+        if problem.cfg.pose_covariance:
+            return gtsam.Marginals(g, result)
+        # speakers only: one elimination in the round ordering leaves them in the root clique
+        return g.linearize(result).eliminateMultifrontal(ordering)
 
-    Speakers and latencies sit in every separator of the Bayes tree (every round
-    sees them), so relinearising them re-eliminates the whole tree: they get the
-    larger ``relinearize_threshold_global``, which keeps the update cost flat.
-    """
-    th = gtsam.ISAM2ThresholdMap()
-    local, glob, rad = acfg.relinearize_threshold, acfg.relinearize_threshold_global, acfg.relinearize_threshold_rad
-    # pose tangent: (x, y, theta) in 2D, (rx, ry, rz, x, y, z) in 3D; headings are weakly observed
-    pose = np.array([local, local, rad]) if d == 2 else np.array([rad, rad, rad, local, local, local])
-    th.insert(("x", pose))
-    th.insert(("s", pose))
-    th.insert(("b", np.array([local])))
-    th.insert(("c", np.array([glob])))  # C = B + D follows every change of a latency D
-    th.insert(("l", np.full(d, glob)))
-    th.insert(("d", np.array([glob])))
-    return th
-
-
-def start_isam2(params: gtsam.ISAM2Params, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                 fallback) -> gtsam.ISAM2:
-    """A new iSAM2 holding ``graph``; weak priors (added to ``graph``) when it is indeterminate."""
-    isam = gtsam.ISAM2(params)
-    try:
-        isam.update(graph, values)
-    except RuntimeError as exc:
-        log.warning("iSAM2 bootstrap: %s; adding weak priors on every variable", " ".join(str(exc).split())[:100])
-        graph.push_back(fallback())
-        isam = gtsam.ISAM2(params)
-        try:
-            isam.update(graph, values)
-        except RuntimeError as exc2:
-            raise SolverError("iSAM2: the system is indeterminate even with weak priors "
-                              f"({' '.join(str(exc2).split())[:120]})") from None
-    return isam
-
-
-def read_round(problem: Problem, isam: gtsam.ISAM2, st: State, i: int) -> None:
-    if problem.d == 2:
-        p = isam.calculateEstimatePose2(X(i))
-        st.position_m[i] = (p.x(), p.y())
-        st.yaw_rad[i] = p.theta()
-    else:
-        p = isam.calculateEstimatePose3(X(i))
-        st.position_m[i] = p.translation()
-        st.yaw_rad[i] = p.rotation().yaw()
-    st.bias_m[i] = isam.calculateEstimateDouble(B(i))
-
-
-def _marginals(problem: Problem, graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, K: int) -> dict:
     out: dict = {}
     try:
-        marginals = gtsam.Marginals(graph, result)
+        marginals = eliminate(graph)
     except RuntimeError as exc:
         # some variable is not fixed by the data: its marginal under weak priors shows which
         log.warning("indeterminate at the solution (%s); marginals under weak priors",
@@ -283,7 +193,7 @@ def _marginals(problem: Problem, graph: gtsam.NonlinearFactorGraph, result: gtsa
         g = gtsam.NonlinearFactorGraph(graph)
         g.push_back(problem.weak_priors(problem.state(result, K), K, 10.0))
         try:
-            marginals = gtsam.Marginals(g, result)
+            marginals = eliminate(g)
         except RuntimeError:
             return out
     for j in np.nonzero(problem.active)[0]:

@@ -78,7 +78,7 @@ class AudioSource:
 class RecordingSource(AudioSource):
     """A dataset's recording (:class:`~fgslam.tools.dataset.Audio`), block by block in bounded memory."""
 
-    def __init__(self, audio: Audio, block_size: int = 4096, speed: float | None = None):
+    def __init__(self, audio: Audio, block_size: int = 512, speed: float | None = None):
         super().__init__(audio.fs_hz, block_size, speed)
         self.audio = audio
 
@@ -92,7 +92,7 @@ class RecordingSource(AudioSource):
 class ArraySource(AudioSource):
     """Samples in memory, (N,), as consecutive blocks."""
 
-    def __init__(self, samples: np.ndarray, fs_hz: float, block_size: int = 4096, speed: float | None = None):
+    def __init__(self, samples: np.ndarray, fs_hz: float, block_size: int = 512, speed: float | None = None):
         super().__init__(fs_hz, block_size, speed)
         self.samples = np.asarray(samples, dtype=np.float64)
 
@@ -125,7 +125,7 @@ class SoundDeviceSource(AudioSource):
     stamp, so the lost span becomes a gap of the right length.
     """
 
-    def __init__(self, device: int | str | None, fs_hz: float = 48000.0, block_size: int = 4096, channel: int = 0,
+    def __init__(self, device: int | str | None, fs_hz: float = 48000.0, block_size: int = 512, channel: int = 0,
                  queue_blocks: int = 64):
         super().__init__(fs_hz, block_size, None)  # the card paces itself
         self.device, self.channel, self.queue_blocks = device, int(channel), int(queue_blocks)

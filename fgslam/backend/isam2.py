@@ -1,0 +1,528 @@
+"""The incremental solver of the round model: iSAM2 fed one round at a time.
+
+:class:`Isam2Tracker` is the loop that ``fgslam run --backend isam2``
+(:func:`fgslam.backend.solve.solve_isam2`) and the online mode
+(:class:`fgslam.online.session.OnlineSession`) share:
+
+1. **bootstrap**: the first rounds (the initial window) are solved in batch
+   (Levenberg-Marquardt with the configured kernel) and handed to iSAM2;
+2. **one update per round**: the round is predicted from the latest estimate
+   (odometry or constant velocity, then local multilateration), its factors go
+   into one ``update``; an update that fails re-bootstraps from a batch solve of
+   everything so far;
+3. **read**: the new pose and emission offset become the start of the next
+   prediction;
+4. **finish**: final iterations, then the estimate of every round.
+
+With ``[isam2] lag_s > 0`` (the default, 30 s) iSAM2 runs as a fixed-lag
+smoother (``gtsam.IncrementalFixedLagSmoother``): rounds older than the lag are
+marginalised, a chunk of ``marginalize_every_s`` at a time, into a prior on the
+speakers and the rounds still in the window, and keep the estimate they had
+when they left. The update cost is then bounded by the window. With
+``lag_s = 0`` every pose stays (full iSAM2); every round sees every speaker, so
+each update would gather every factor on the speakers: the speakers get new
+variables every ``segment_rounds`` rounds, tied to the previous ones, which
+keeps that to one segment. What is left grows slowly with the recording (GTSAM
+walks the whole Bayes tree once per update). Measured in docs/backend.md, "iSAM2".
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, D, L, S, X
+
+from fgslam.backend.graph import GraphConfig, Problem, State
+from fgslam.backend.init import InitConfig, propagate
+from fgslam.backend.optimize import levenberg_marquardt
+from fgslam.errors import ConfigError, SolverError
+
+log = logging.getLogger(__name__)
+
+TIE_SIGMA_M = 1e-5  #: sigma of the equality between a speaker's (or latency's) variables of consecutive segments
+
+
+@dataclass
+class Isam2Config:
+    """Section ``[isam2]``: the incremental solver (one update per round after a batch bootstrap)."""
+
+    bootstrap_rounds: int = 0
+    #: relinearisation thresholds (m, rad): an estimate further than this from its linearisation point is
+    #: relinearised. Coarse ones (1 cm / 5 cm) left iSAM2 centimetres from the batch optimum
+    #: (docs/backend.md, "iSAM2")
+    relinearize_threshold: float = 0.001
+    relinearize_threshold_rad: float = 0.005
+    relinearize_threshold_global: float = 0.002
+    #: the relinearisation check runs every this many updates (each relinearisation of the speakers
+    #: re-eliminates every clique that holds them)
+    relinearize_skip: int = 5
+    #: check only the top of the Bayes tree for relinearisation, down to where nothing exceeds the thresholds
+    partial_relinearization_check: bool = True
+    #: iSAM2 back-substitution stops where a variable's update is below this (GTSAM's wildfire threshold)
+    wildfire_threshold: float = 0.001
+    #: > 0: fixed-lag smoother -- rounds older than this many seconds are marginalised (they keep the
+    #: estimate they had when they left the window), so an update costs the same at any length of
+    #: recording; 0: full iSAM2 (every pose stays; the update cost grows slowly with the recording)
+    lag_s: float = 30.0
+    #: fixed lag: rounds leave the window in chunks of this many seconds (at most half the lag; 0: one
+    #: round per update)
+    marginalize_every_s: float = 5.0
+    #: full iSAM2: every this many rounds the speakers (and latencies) get new variables, tied to the
+    #: previous ones by an exact equality, so an update touches only the current segment's factors on
+    #: them (0: one variable each for the whole recording)
+    segment_rounds: int = 200
+    final_iterations: int = 3
+    final_relinearizations: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if (self.bootstrap_rounds < 0 or self.relinearize_skip < 1 or self.final_iterations < 0
+                or self.final_relinearizations < 0 or self.segment_rounds < 0):
+            raise ConfigError("[isam2] bootstrap_rounds, segment_rounds and final_iterations must be >= 0, "
+                              "relinearize_skip >= 1")
+        for name in ("relinearize_threshold", "relinearize_threshold_rad", "relinearize_threshold_global",
+                     "wildfire_threshold"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"[isam2] {name} = {getattr(self, name)!r}, expected > 0")
+        if self.marginalize_every_s < 0:
+            raise ConfigError(f"[isam2] marginalize_every_s = {self.marginalize_every_s!r}, expected >= 0")
+        if self.lag_s < 0:
+            raise ConfigError(f"[isam2] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
+
+
+def relinearize_thresholds(d: int, acfg: Isam2Config) -> gtsam.ISAM2ThresholdMap:
+    """Relinearisation thresholds per variable type.
+
+    Speakers and latencies sit in every separator of the Bayes tree (every round
+    sees them), so relinearising them re-eliminates the whole tree: they get the
+    larger ``relinearize_threshold_global``.
+    """
+    th = gtsam.ISAM2ThresholdMap()
+    local, glob, rad = acfg.relinearize_threshold, acfg.relinearize_threshold_global, acfg.relinearize_threshold_rad
+    # pose tangent: (x, y, theta) in 2D, (rx, ry, rz, x, y, z) in 3D; headings are weakly observed
+    pose = np.array([local, local, rad]) if d == 2 else np.array([rad, rad, rad, local, local, local])
+    th.insert(("x", pose))
+    th.insert(("s", pose))
+    th.insert(("b", np.array([local])))
+    th.insert(("c", np.array([glob])))  # C = B + D follows every change of a latency D
+    th.insert(("l", np.full(d, glob)))
+    th.insert(("d", np.array([glob])))
+    return th
+
+
+def update_stats(update_ms: list[float]) -> dict:
+    """``info`` entries for per-round iSAM2 update times (ms): summary, growth, and every update (s).
+
+    Without any update (the bootstrap covered every round) the summary is empty, not zeros.
+    """
+    u = np.asarray(update_ms, dtype=float)
+    if len(u) == 0:
+        return {"update_ms": {"n": 0}, "update_times_s": []}
+    return {"update_ms": {"median": float(np.median(u)), "p95": float(np.percentile(u, 95)), "max": float(u.max()),
+                          "n": len(u),
+                          # cost growth: median per-update time of each block of 1000 updates
+                          "median_per_1000": [float(np.median(u[a:a + 1000])) for a in range(0, len(u), 1000)]},
+            # every update, in s, for the report's update-time plot
+            "update_times_s": [round(x * 1e-3, 7) for x in u]}
+
+
+def grow(st: State, n: int) -> State:
+    """``st`` with room for ``n`` rounds (new rows zero; :func:`propagate` predicts them)."""
+    k = len(st.bias_m)
+    if n <= k:
+        return st
+    pad = lambda a: np.concatenate([a, np.zeros((n - k,) + a.shape[1:])])  # noqa: E731
+    return State(pad(st.position_m), pad(st.yaw_rad), st.speakers_m, pad(st.bias_m), st.latency_m)
+
+
+def _one_line(exc: Exception, n: int) -> str:
+    return " ".join(str(exc).split())[:n]
+
+
+class Isam2Tracker:
+    """iSAM2 over the rounds of ``problem``: :meth:`bootstrap`, :meth:`add_round` per round, :meth:`finish`.
+
+    The rounds of ``problem`` may grow between calls (online mode); round ``i``
+    must exist when :meth:`add_round` gets it.
+
+    Parameters
+    ----------
+    problem : Problem
+    gcfg, icfg, acfg : GraphConfig, InitConfig, Isam2Config
+    """
+
+    def __init__(self, problem: Problem, gcfg: GraphConfig, icfg: InitConfig, acfg: Isam2Config):
+        self.problem, self.gcfg, self.acfg = problem, gcfg, acfg
+        self.lag_s = acfg.lag_s
+        self._one = InitConfig(**{**icfg.__dict__, "block_rounds": 1})  # predictions: one round at a time
+        self.params = gtsam.ISAM2Params()
+        self.params.setRelinearizeThreshold(relinearize_thresholds(problem.d, acfg))
+        self.params.relinearizeSkip = acfg.relinearize_skip
+        self.params.enablePartialRelinearizationCheck = acfg.partial_relinearization_check
+        gn = gtsam.ISAM2GaussNewtonParams()
+        gn.setWildfireThreshold(acfg.wildfire_threshold)
+        self.params.setOptimizationParams(gn)
+        self.isam: gtsam.ISAM2 | gtsam.IncrementalFixedLagSmoother | None = None
+        self.graph_all = gtsam.NonlinearFactorGraph()  # every factor so far, for a re-bootstrap and the error
+        self.st: State | None = None  # latest estimate of every round (frozen ones: their last one)
+        self.frame: State | None = None  # the state the frame factors were built from
+        self.n_rounds = 0  # rounds in the solver so far
+        self.bootstrap_rounds = 0
+        self.update_ms: list[float] = []  # wall time of each update
+        self.update_cpu_ms: list[float] = []  # its CPU time (this process), the cost on a shared machine
+        self.predict_ms: list[float] = []
+        self.rebootstraps = 0
+        self.frozen = 0  # rounds [0, frozen) read for the last time (marginalised, or about to be)
+        #: speaker segments (full iSAM2 only): segment c > 0 holds L(c*J + j) and D(c*J + j) for L(j), D(j)
+        self.segment_rounds = acfg.segment_rounds if self.lag_s <= 0 else 0
+        self.segment = 0
+        self._segment_start = 0
+        self._rekey: dict[int, int] = {}
+        #: the last added round, its arrival factors' indices in the solver and in graph_all
+        self._arrivals_prev: tuple[int, list[int], list[int]] | None = None
+
+    # ------------------------------------------------------------------ the loop
+    def bootstrap(self, st: State, n: int) -> None:
+        """Solve rounds [0, n) from ``st`` in batch and start iSAM2 on them.
+
+        Raises
+        ------
+        SolverError
+            The window stays indeterminate even with weak priors.
+        """
+        problem = self.problem
+        graph = problem.round_factors(0, n)
+        graph.push_back(problem.frame_factors("map", st))
+        values = problem.values(st, 0, n, True)
+        # the window again with the configured kernel (the initial windows use Huber)
+        values, _ = levenberg_marquardt(graph, values, self.gcfg.max_iterations, self.gcfg.relative_tol,
+                                        lambda: problem.weak_priors(st, n, 10.0), "iSAM2 bootstrap")
+        self.st = self._merge(st, values, n)
+        self.frame = st  # its first pose fixes the gauge where the known points do not
+        self.graph_all = graph
+        self.n_rounds = self.bootstrap_rounds = n
+        self.frozen = 0
+        self._start(graph, values, lambda: problem.weak_priors(self.st, n, 10.0))
+
+    def add_round(self, i: int) -> None:
+        """Predict round ``i`` (the next one) from the latest estimate, add it with one update, read it."""
+        problem = self.problem
+        tp = time.perf_counter()
+        # predict round i from the latest estimate (odometry or constant velocity, then local multilateration)
+        st = propagate(problem, grow(self.st, i + 1), i, self._one, i + 1)
+        # without odometry the motion within a round comes from the track: round i backwards only, and the
+        # previous round again, now centred on its neighbours (as the batch solver does), its arrival
+        # factors replaced in this update
+        refresh = not problem.has_odometry and self._arrivals_prev is not None and self._arrivals_prev[0] == i - 1
+        problem.velocity_offsets(st, i - 1 if refresh else i, i + 1)
+        redo = self._segment_keys(self._arrival_factors(i - 1)) if refresh else gtsam.NonlinearFactorGraph()
+        g = problem.round_factors(i, i + 1)
+        v = problem.values(st, i, i + 1, False)
+        ties = (self._new_segment(v, i) if self.segment_rounds and i - self._segment_start >= self.segment_rounds
+                else None)
+        g = self._segment_keys(g)
+        if ties is not None:
+            g.push_back(ties)
+        n_new = g.size()
+        mine = [k for k in range(n_new) if self._is_arrival(g.at(k))]  # round i's arrival factors in g
+        g.push_back(redo)
+        remove = self._arrivals_prev[1] if refresh else []
+        self.predict_ms.append(1e3 * (time.perf_counter() - tp))
+        tu, tc = time.perf_counter(), time.process_time()
+        base = self.graph_all.size()
+        try:
+            idx = self._update(g, v, i, st, remove)
+        except RuntimeError as exc:
+            # indeterminate or diverged: re-bootstrap from a batch solve of everything so far
+            self.rebootstraps += 1
+            log.warning("iSAM2 update of round %d failed (%s); re-bootstrapping with a batch solve",
+                        problem.rounds.k[i], _one_line(exc, 100))
+            self._push(g, n_new, refresh)
+            cur = self.current(st, i)
+            for key in v.keys():
+                if not cur.exists(key):  # a failed update may already hold some of the new variables
+                    cur.insert(key, _value(v, key, problem.d))
+            cur, _ = levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
+                                         lambda: problem.weak_priors(problem.state(cur, i + 1, st), i + 1, 10.0),
+                                         "iSAM2 re-bootstrap")
+            st = self._merge(st, cur, i + 1)
+            self.frozen = 0
+            self._start(self.graph_all, cur, lambda: problem.weak_priors(st, i + 1, 10.0))
+            idx = list(range(base, base + n_new))  # a fresh solver numbers the factors as graph_all does
+        else:
+            self._push(g, n_new, refresh)
+        # where round i's arrival factors are: in the solver, in graph_all
+        self._arrivals_prev = (i, [int(idx[k]) for k in mine], [base + k for k in mine])
+        self.update_ms.append(1e3 * (time.perf_counter() - tu))
+        self.update_cpu_ms.append(1e3 * (time.process_time() - tc))
+        self.n_rounds = i + 1
+        # keep the latest pose and offset for the next prediction
+        self.read_round(st, i)
+        self.st = st
+
+    def _push(self, g: gtsam.NonlinearFactorGraph, n_new: int, refresh: bool) -> None:
+        """Round i's factors (the first ``n_new`` of ``g``) into graph_all, the refreshed ones in place."""
+        for k in range(n_new):
+            self.graph_all.push_back(g.at(k))
+        if refresh:
+            for k, pos in enumerate(self._arrivals_prev[2]):
+                self.graph_all.replace(pos, g.at(n_new + k))
+
+    def _arrival_factors(self, i: int) -> gtsam.NonlinearFactorGraph:
+        """The arrival (range) factors of round ``i`` alone, with its current sensor offsets."""
+        out = gtsam.NonlinearFactorGraph()
+        g = self.problem.round_factors(i, i + 1)
+        for k in range(g.size()):
+            if self._is_arrival(g.at(k)):
+                out.push_back(g.at(k))
+        return out
+
+    @staticmethod
+    def _is_arrival(f) -> bool:
+        # of a round's factors only the arrivals touch a speaker (ties touch two and come last)
+        keys = f.keys()
+        return len(keys) == 3 and chr(gtsam.Symbol(keys[1]).chr()) == "l"
+
+    def finish(self) -> gtsam.Values:
+        """Final iterations; the estimate of every round so far and of the speakers and latencies.
+
+        Full iSAM2: up to ``final_iterations`` relinearisations of every factor
+        with a full back-substitution, each kept only while it lowers the error
+        of the whole graph (an undamped Gauss-Newton step on robust costs can
+        overshoot). Fixed lag: ``final_iterations`` updates of the window;
+        marginalised rounds keep their last estimate.
+        """
+        n = self.n_rounds
+        if self.lag_s > 0:
+            for _ in range(self.acfg.final_iterations):
+                self.isam.update()
+            return self.current(self.st, n)
+        result = self.isam.calculateBestEstimate()  # full back-substitution, no wildfire threshold
+        err = self.graph_all.error(result)
+        for _ in range(self.acfg.final_iterations):
+            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+            cand = self.isam.calculateBestEstimate()
+            e = self.graph_all.error(cand)
+            if not e < err:
+                break
+            result, err = cand, e
+        for _ in range(self.acfg.final_relinearizations):
+            # relinearise every factor at the estimate in a fresh iSAM2 and take one Gauss-Newton step
+            self.isam = gtsam.ISAM2(self.params)
+            self.isam.update(self.graph_all, result)
+            result = self.isam.calculateBestEstimate()
+        return result
+
+    # ------------------------------------------------------------------ speaker segments
+    def _globals(self) -> list[tuple[int, int]]:
+        """(variable L(j) or D(j), its index j) of every speaker and latency in the graph."""
+        p = self.problem
+        return ([(L(int(j)), int(j)) for j in np.nonzero(p.active)[0]]
+                + [(D(int(j)), int(j)) for j in np.nonzero(p.latency_free)[0]])
+
+    def _new_segment(self, v: gtsam.Values, i: int) -> gtsam.NonlinearFactorGraph:
+        """Start the next segment at round ``i``: new speaker and latency variables (into ``v``), and the ties.
+
+        Every round sees every speaker, so with one variable per speaker each
+        update would gather all factors on it (iSAM2 re-eliminates the speakers
+        every time); with a variable per segment, only those of the current one.
+        """
+        p = self.problem
+        self.segment += 1
+        self._segment_start = i
+        g = gtsam.NonlinearFactorGraph()
+        for key, j in self._globals():
+            old = self._rekey.get(key, key)
+            new = gtsam.Symbol(chr(gtsam.Symbol(key).chr()), self.segment * p.J + j).key()
+            if chr(gtsam.Symbol(key).chr()) == "l":
+                pt = self.speaker(j)
+                v.insert(new, pt)
+                cls = gtsam.BetweenFactorPoint2 if p.d == 2 else gtsam.BetweenFactorPoint3
+                g.add(cls(old, new, np.zeros(p.d), gtsam.noiseModel.Isotropic.Sigma(p.d, TIE_SIGMA_M)))
+            else:
+                v.insert(new, self.isam.calculateEstimateDouble(old))
+                g.add(gtsam.BetweenFactorDouble(old, new, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, TIE_SIGMA_M)))
+            self._rekey[key] = new
+        return g
+
+    def _segment_keys(self, g: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+        """``g`` with the speakers and latencies of the current segment in place of L(j), D(j)."""
+        if not self._rekey:
+            return g
+        out = gtsam.NonlinearFactorGraph()
+        for k in range(g.size()):
+            f = g.at(k)
+            keys = list(f.keys())
+            new = [self._rekey.get(key, key) for key in keys]
+            out.add(f if new == keys else f.rekey(new))
+        return out
+
+    # ------------------------------------------------------------------ the solver: iSAM2 or fixed-lag iSAM2
+    def _start(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, fallback) -> None:
+        if self.lag_s <= 0:
+            self.isam = start_isam2(self.params, graph, values, fallback)
+            return
+        last = max(gtsam.Symbol(k).index() for k in values.keys() if chr(gtsam.Symbol(k).chr()) == "x")
+        self.isam = start_isam2(self.params, graph, values, fallback,
+                                lambda: gtsam.IncrementalFixedLagSmoother(self.lag_s, self.params),
+                                self._timestamps(values, last))
+        # rounds already past the lag leave at once, with the values they came with
+        t = self._stamps(last + 1)
+        self.frozen = int(np.searchsorted(t, t[-1] - self.lag_s, side="left"))
+
+    def _stamps(self, n: int) -> np.ndarray:
+        """Smoother times of rounds [0, n): their pose time, rounded up to the end of its
+        ``marginalize_every_s`` chunk, so rounds leave the window a chunk at a time, s (n,).
+
+        Making old rounds leaves of the Bayes tree re-eliminates the whole window: once a chunk, not once a
+        round.
+        """
+        t = self.problem.rounds.t_s[:n]
+        c = min(self.acfg.marginalize_every_s, 0.5 * self.lag_s)
+        if c <= 0:
+            return t
+        t0 = self.problem.rounds.t_s[0]
+        return t0 + np.ceil((t - t0) / c - 1e-9) * c
+
+    def _timestamps(self, values: gtsam.Values, i: int) -> dict[int, float]:
+        """Smoother time of each new key (its round's); speakers and latencies: that of round ``i``."""
+        problem = self.problem
+        t = self._stamps(i + 1)
+        latest = float(t[i])
+        out = {}
+        for key in values.keys():
+            sym = gtsam.Symbol(key)
+            c, idx = chr(sym.chr()), sym.index()
+            out[key] = latest if c in "ld" else float(t[0 if c == "s" else idx // problem.J if c == "c" else idx])
+        for j in np.nonzero(problem.active)[0]:
+            out[L(int(j))] = latest
+        for j in np.nonzero(problem.latency_free)[0]:
+            out[D(int(j))] = latest
+        return out
+
+    def _update(self, g: gtsam.NonlinearFactorGraph, v: gtsam.Values, i: int, st: State,
+                remove: list[int]) -> list[int]:
+        """One solver update (removing the factors ``remove``); the solver's indices of the factors of ``g``."""
+        if self.lag_s <= 0:
+            return list(self.isam.update(g, v, remove).getNewFactorsIndices())
+        # rounds leaving the window: keep their last estimate (they are marginalised in this update); the
+        # first round that stays is read now too, as the marginalisation disturbs its neighbour's estimate
+        t = self._stamps(i + 1)
+        first_kept = int(np.searchsorted(t, t[i] - self.lag_s, side="left"))
+        upto = min(first_kept + 1, i) if first_kept > self.frozen else self.frozen
+        for m in range(self.frozen, upto):
+            self.read_round(st, m)
+        self.frozen = max(self.frozen, upto)
+        self.isam.update(g, v, self._timestamps(v, i), remove)
+        return list(self.isam.getISAM2Result().getNewFactorsIndices())
+
+    # ------------------------------------------------------------------ reading the estimate
+    def read_round(self, st: State, i: int) -> None:
+        """Pose and emission offset of round ``i`` from the solver into ``st``."""
+        if self.problem.d == 2:
+            p = self.isam.calculateEstimatePose2(X(i))
+            st.position_m[i] = (p.x(), p.y())
+            st.yaw_rad[i] = p.theta()
+        else:
+            p = self.isam.calculateEstimatePose3(X(i))
+            st.position_m[i] = p.translation()
+            st.yaw_rad[i] = p.rotation().yaw()
+        st.bias_m[i] = self.isam.calculateEstimateDouble(B(i))
+
+    def current(self, st: State, n: int) -> gtsam.Values:
+        """The estimate of rounds [0, n) and the globals: the solver's, plus the frozen rounds from ``st``."""
+        problem = self.problem
+        cur = self.isam.calculateEstimate()
+        gone = self.frozen
+        while gone > 0 and cur.exists(X(gone - 1)):  # read ahead of its marginalisation, still in the window
+            gone -= 1
+        if gone:
+            if problem.latency_free.any():  # the frozen rounds' C = B + D with the latest latencies
+                st = st.copy()
+                for j in np.nonzero(problem.latency_free)[0]:
+                    st.latency_m[j] = cur.atDouble(D(int(j)))
+            cur.insert(problem.values(st, 0, gone, False))
+            if problem.start_delta is not None and not cur.exists(S(0)):
+                cur.insert(S(0), problem.pose(st.position_m[0], st.yaw_rad[0]).compose(problem.start_delta))
+        return cur
+
+    def speaker(self, j: int) -> np.ndarray:
+        """Current estimate of speaker ``j``, (d,) m."""
+        get = self.isam.calculateEstimatePoint2 if self.problem.d == 2 else self.isam.calculateEstimatePoint3
+        return np.asarray(get(self._rekey.get(L(int(j)), L(int(j)))))
+
+    def speaker_sigmas(self) -> dict[int, np.ndarray]:
+        """Marginal one-sigma per axis of every mapped speaker, (d,) m (speakers without one left out)."""
+        out = {}
+        for j in np.nonzero(self.problem.active)[0]:
+            key = self._rekey.get(L(int(j)), L(int(j)))  # the current segment's: near the root, cheap
+            try:
+                out[int(j)] = np.sqrt(np.diag(self.isam.marginalCovariance(key)))
+            except RuntimeError:
+                pass
+        return out
+
+    def pose_sigmas(self) -> list[list[float]] | None:
+        """Marginal position sigmas (d,) m of every round (full iSAM2 only; None with a lag)."""
+        if self.lag_s > 0:
+            return None
+        d = self.problem.d
+        return [np.sqrt(np.diag(self.isam.marginalCovariance(X(i))))[-d:].tolist() if d == 3
+                else np.sqrt(np.diag(self.isam.marginalCovariance(X(i))))[:2].tolist()
+                for i in range(self.n_rounds)]
+
+    def info(self) -> dict:
+        """Solver figures for ``Estimate.info``."""
+        return {"lag_s": self.lag_s, "marginalised_rounds": self.frozen if self.lag_s > 0 else 0,
+                "speaker_segments": self.segment + 1,
+                "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
+                **update_stats(self.update_ms),
+                "update_cpu_ms": update_stats(self.update_cpu_ms)["update_ms"],
+                "predict_ms_median": float(np.median(self.predict_ms)) if self.predict_ms else 0.0}
+
+    def _merge(self, st: State, values: gtsam.Values, n: int) -> State:
+        """``st`` with rounds [0, n) and the globals from ``values``."""
+        new = self.problem.state(values, n, st)
+        out = grow(st.copy(), n)
+        out.position_m[:n], out.yaw_rad[:n], out.bias_m[:n] = new.position_m, new.yaw_rad, new.bias_m
+        out.speakers_m, out.latency_m = new.speakers_m, new.latency_m
+        return out
+
+
+def _value(v: gtsam.Values, key: int, d: int):
+    c = chr(gtsam.Symbol(key).chr())
+    if c in "xs":
+        return v.atPose2(key) if d == 2 else v.atPose3(key)
+    if c == "l":
+        return v.atPoint2(key) if d == 2 else v.atPoint3(key)
+    return v.atDouble(key)
+
+
+def start_isam2(params: gtsam.ISAM2Params, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                fallback, make=None, timestamps: dict | None = None):
+    """A new iSAM2 (or ``make()``, a fixed-lag smoother updated with ``timestamps``) holding ``graph``.
+
+    When the system is indeterminate, weak priors (``fallback()``, added to ``graph``) make it determinate.
+    """
+    def start():
+        isam = gtsam.ISAM2(params) if make is None else make()
+        if timestamps is None:
+            isam.update(graph, values)
+        else:
+            isam.update(graph, values, timestamps)
+        return isam
+
+    try:
+        return start()
+    except RuntimeError as exc:
+        log.warning("iSAM2 bootstrap: %s; adding weak priors on every variable", _one_line(exc, 100))
+    graph.push_back(fallback())
+    try:
+        return start()
+    except RuntimeError as exc2:
+        raise SolverError("iSAM2: the system is indeterminate even with weak priors "
+                          f"({_one_line(exc2, 120)})") from None

@@ -1,0 +1,119 @@
+"""The iSAM2 tracker: speaker segments, the fixed-lag smoother, and one loop for offline and online.
+
+Synthetic arrivals (10 us timing noise, odometry), so the batch optimum is known
+to be unique and close to the truth. Tolerances (physical units):
+
+* speaker segments change the cost, not the accuracy: with and without them
+  the final estimate within ``VS_BATCH_M`` = 1 cm of batch LM on every pose and
+  speaker (the issue's target), and the speakers' marginal sigmas within
+  ``SIGMA_UM`` = 100 um of each other;
+* a 20 s fixed lag (old rounds keep the estimate they had when they left the
+  window) also within ``VS_BATCH_M`` of batch on a 40 s run;
+* without odometry (the within-round motion of each round recomputed from
+  both neighbours once the next round is in, its arrival factors replaced) and
+  after a forced re-bootstrap: within ``VS_BATCH_M`` of batch;
+* the online session and ``solve_isam2`` run the same tracker: on the same
+  arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
+  only up to the stream time and builds each round's measurements alone, so
+  the interpolated odometry differs by well under a millimetre).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fgslam.backend import isam2
+from fgslam.backend.isam2 import Isam2Config
+from fgslam.backend.solve import solve_batch, solve_isam2
+from fgslam.backend.synthetic import SyntheticConfig, make_dataset
+from fgslam.errors import ConfigError
+from fgslam.online.session import OnlineConfig, OnlineSession
+from fgslam.online.source import OdometryStream
+from frontend.stream import Arrival
+
+SIGMA_UM = 100.0
+VS_BATCH_M = 0.01
+SAME_LOOP_M = 0.005
+QUIET = Isam2Config(progress=False)
+
+
+def _largest_difference(a, b) -> float:
+    return max(float(np.linalg.norm(a.position_m - b.position_m, axis=1).max()),
+               max(float(np.linalg.norm(a.speakers[s] - b.speakers[s])) for s in a.speakers))
+
+
+def _synthetic(duration_s: float):
+    return make_dataset(SyntheticConfig(seed=11, duration_s=duration_s, arrival_sigma_s=10e-6))[0]
+
+
+def test_speaker_segments_change_only_the_cost():
+    ds = _synthetic(25.0)
+    batch = solve_batch(ds, {})
+    full = dataclasses.replace(QUIET, lag_s=0.0)
+    seg = solve_isam2(ds, {"isam2": dataclasses.replace(full, segment_rounds=50)})
+    one = solve_isam2(ds, {"isam2": dataclasses.replace(full, segment_rounds=0)})
+    assert seg.info["speaker_segments"] >= 3 and one.info["speaker_segments"] == 1
+    assert _largest_difference(seg, batch) < VS_BATCH_M and _largest_difference(one, batch) < VS_BATCH_M
+    for sid, s in seg.speaker_sigma_m.items():  # marginals of the newest segment's variables
+        assert np.all(np.abs(s - one.speaker_sigma_m[sid]) < SIGMA_UM * 1e-6), sid
+
+
+@pytest.fixture(scope="module")
+def ds40():
+    return _synthetic(40.0)
+
+
+def test_fixed_lag_marginalises_and_ends_within_1cm_of_batch(ds40):
+    batch = solve_batch(ds40, {})
+    est = solve_isam2(ds40, {"isam2": dataclasses.replace(QUIET, lag_s=20.0)})
+    assert est.info["lag_s"] == 20.0 and est.info["marginalised_rounds"] > 150
+    assert _largest_difference(est, batch) < VS_BATCH_M
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 5.0])
+def test_without_odometry_and_after_a_failed_update(monkeypatch, lag_s):
+    ds, _ = make_dataset(SyntheticConfig(seed=7, odometry=False, known_speakers=3, n_speakers=4, duration_s=20.0,
+                                         arrival_sigma_s=10e-6))
+    batch = solve_batch(ds, {})
+    update = isam2.Isam2Tracker._update
+    failed = []
+
+    def fail_once(self, g, v, i, st, remove):
+        if i == self.bootstrap_rounds + 40 and not failed:
+            failed.append(i)
+            raise RuntimeError("Indeterminant linear system (test)")
+        return update(self, g, v, i, st, remove)
+
+    monkeypatch.setattr(isam2.Isam2Tracker, "_update", fail_once)
+    est = solve_isam2(ds, {"isam2": dataclasses.replace(QUIET, lag_s=lag_s, segment_rounds=50)})
+    assert failed and est.info["rebootstraps"] == 1
+    assert _largest_difference(est, batch) < VS_BATCH_M
+
+
+def test_online_session_runs_the_loop_of_solve_isam2(ds40):
+    sections = {"isam2": QUIET, "online": OnlineConfig(lag_s=10.0, final_polish=False)}
+    session = OnlineSession(ds40, sections, OdometryStream(ds40.odometry))
+    arr = ds40.arrivals
+    order = np.lexsort((arr.speaker, arr.round))
+    rounds = arr.round[order]
+    for r in np.unique(rounds):
+        m = order[rounds == r]
+        session.add_round([Arrival(int(arr.round[k]), int(arr.speaker[k]), float(arr.t_s[k]), 20.0, 1.0, 0.0)
+                           for k in m], float(arr.t_s[m].max()) + 0.2)
+    online = session.estimate()
+    offline = solve_isam2(ds40, {"isam2": dataclasses.replace(QUIET, lag_s=10.0)})
+    assert online.info["backend"] == "online-fixed-lag" and online.info["final_polish"] == {}
+    assert len(online.t_s) == len(offline.t_s)
+    assert np.linalg.norm(online.position_m - offline.position_m, axis=1).max() < SAME_LOOP_M
+
+
+def test_bad_isam2_config_gets_a_clear_error():
+    with pytest.raises(ConfigError, match="lag_s"):
+        Isam2Config(lag_s=-1.0)
+    with pytest.raises(ConfigError, match="segment_rounds"):
+        Isam2Config(segment_rounds=-5)
+    with pytest.raises(ConfigError, match="wildfire_threshold"):
+        Isam2Config(wildfire_threshold=0.0)
