@@ -20,7 +20,7 @@ from tqdm import tqdm
 from fgslam.backend.graph import GraphConfig, Problem, State
 from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import Isam2Config, Isam2Tracker
-from fgslam.backend.measurements import build_rounds, rotation
+from fgslam.backend.measurements import build_rounds
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import SolverError
 from fgslam.estimate import Estimate
@@ -205,22 +205,12 @@ def _marginals(problem: Problem, graph: gtsam.NonlinearFactorGraph, result: gtsa
     return out
 
 
-def residuals(problem: Problem, st: State) -> np.ndarray:
-    """Arrival residuals ``|x + R off - s| + b + d - z`` of the used arrivals, m, (M_used,)."""
-    r = problem.rounds
-    m = problem.m_idx
-    i = r.round_idx[m]
-    j = r.speaker[m]
-    rot = rotation(st.yaw_rad[i], problem.d)
-    p = st.position_m[i] + np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
-    return np.linalg.norm(p - st.speakers_m[j], axis=1) + st.bias_m[i] + st.latency_m[j] - r.range_m[m]
-
-
 def estimate_from_state(problem: Problem, st: State, marg: dict, info: dict) -> Estimate:
     ds, r = problem.ds, problem.rounds
     c = ds.speed_of_sound_mps
-    res = residuals(problem, st)
-    sigma = problem.cfg.range_sigma_m
+    res = problem.residuals(st)
+    # 3 sigma of each arrival's own noise model (per-speaker sigma, SNR factor)
+    sigma = problem.speaker_sigma_m[r.speaker[problem.m_idx]] * problem.arrival_scale[problem.m_idx]
     ids = ds.speaker_ids
     speakers = {ids[j]: st.speakers_m[j].copy() for j in np.nonzero(problem.active)[0]}
     # a speaker the data do not fix (huge marginal sigma, or none at all) is reported as unmapped
