@@ -112,22 +112,7 @@ def test_stacked_factor_jacobians_match_numerical(loss):
         values.insert(B(p), 0.05 * p)
     lin = factor.linearize(values)
     jac_analytic, _ = lin.jacobian()
-    eps = 1e-6
-    cols = []
-    for key in factor.keys():
-        dim = 1 if gtsam.Symbol(key).chr() == ord("b") else 3
-        for i in range(dim):
-            delta = gtsam.VectorValues()
-            for k2 in factor.keys():
-                d2 = 1 if gtsam.Symbol(k2).chr() == ord("b") else 3
-                vec = np.zeros(d2)
-                if k2 == key:
-                    vec[i] = eps
-                delta.insert(k2, vec)
-            plus = factor.whitenedError(values.retract(delta))
-            minus = factor.whitenedError(values.retract(delta.scale(-1.0)))
-            cols.append((plus - minus) / (2 * eps))
-    jac_numeric = np.column_stack(cols)
+    jac_numeric = _numeric_jacobian(factor, values, ("b",))
     scale = max(1.0, np.abs(jac_numeric).max())
     np.testing.assert_allclose(jac_analytic, jac_numeric, atol=1e-5 * scale)
 
