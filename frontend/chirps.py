@@ -66,22 +66,51 @@ def lfm_at(chirp: Chirp, t_s: np.ndarray) -> np.ndarray:
     return chirp.amplitude * win * np.sin(phase)
 
 
-def design_bank(n_speakers: int, band_hz: tuple[float, float] = DEFAULT_BAND_HZ, duration_s: float = 0.010,
-                taper: float = 0.2, guard_hz: float = 200.0) -> list[Chirp]:
-    """Linear sweeps in disjoint sub-bands of ``band_hz``, alternating up and down.
+#: bank designs of :func:`design_bank`
+DESIGNS = ("subbands", "pairs")
 
-    Disjoint bands keep the cross-correlation between speakers near the level
-    of the window's spectral leakage; alternating directions lowers it further
-    where neighbouring bands overlap through the taper. ``guard_hz`` is left
-    free between neighbouring sub-bands.
+
+def design_bank(n_speakers: int, band_hz: tuple[float, float] = DEFAULT_BAND_HZ, duration_s: float = 0.010,
+                taper: float = 0.2, guard_hz: float = 50.0, design: str = "subbands") -> list[Chirp]:
+    """A chirp per speaker in ``band_hz``: linear sweeps, alternating up and down.
+
+    Parameters
+    ----------
+    n_speakers : int
+    band_hz : (float, float)
+        Band of the bank, Hz.
+    duration_s, taper : float
+        Every chirp's duration (s) and Tukey window fraction.
+    guard_hz : float
+        Left free between neighbouring sub-bands, Hz.
+    design : str
+        ``"subbands"`` (default): each speaker its own disjoint sub-band of width
+        ``band / n_speakers - guard_hz``. Disjoint bands keep the cross-talk near the
+        level of the window's spectral leakage; alternating directions lowers it
+        where neighbouring bands overlap through the taper. The guard was 200 Hz
+        until 13 Dec 2026 (``guard_hz=200`` gives that bank): 50 Hz widens each band
+        by 15 % with 6 speakers, which the frontend benchmark rewards (docs/frontend.md).
+        ``"pairs"``: ceil(n / 2) sub-bands, an up- and a down-sweep sharing each
+        (twice the bandwidth per speaker, but the partners' cross-talk is only
+        about 1 / (bandwidth x duration): -13 dB at 10 ms with 6 speakers, -20 dB at
+        40 ms); with 10 ms chirps it loses far more arrivals than it gains accuracy.
+
+    Returns
+    -------
+    list of Chirp, (n_speakers,)
     """
     if n_speakers < 1:
         raise ValueError("n_speakers must be >= 1")
+    if design not in DESIGNS:
+        raise ValueError(f"design must be one of {', '.join(DESIGNS)}, got {design!r}")
+    per_band = 2 if design == "pairs" else 1
+    n_bands = -(-n_speakers // per_band)
     lo, hi = band_hz
-    width = (hi - lo) / n_speakers
+    width = (hi - lo) / n_bands
     bank = []
     for j in range(n_speakers):
-        f_lo, f_hi = lo + j * width + guard_hz / 2, lo + (j + 1) * width - guard_hz / 2
+        b = j // per_band
+        f_lo, f_hi = lo + b * width + guard_hz / 2, lo + (b + 1) * width - guard_hz / 2
         f0, f1 = (f_lo, f_hi) if j % 2 == 0 else (f_hi, f_lo)
         bank.append(Chirp(kind="lfm", f0_hz=round(f0, 3), f1_hz=round(f1, 3), duration_s=duration_s, taper=taper))
     return bank
@@ -95,8 +124,9 @@ def cross_talk_db(chirps: list[Chirp], fs_hz: float, root: Path | None = None) -
     ndarray, (n, n)
         Entry (i, j): peak envelope power of chirp i in speaker j's filter over chirp i's
         own peak power, dB (0 on the diagonal). The default disjoint bank
-        (``design_bank``) measures about -31 dB for neighbouring bands with 4 speakers
-        and -28 dB with 6 at 48 kHz, and below -60 dB for bands further apart.
+        (``design_bank``, 10 ms, 50 Hz guard) measures -28.6 dB for neighbouring bands
+        with 4 speakers and -25.8 dB with 6 at 48 kHz (-30.9 / -28.4 dB with the former
+        200 Hz guard), and below -60 dB for bands further apart.
     """
     from frontend.matched import MatchedFilterBank
 

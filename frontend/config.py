@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fgslam.errors import ConfigError
+
 
 @dataclass
 class FrontendConfig:
@@ -48,6 +50,10 @@ class FrontendConfig:
     #: docs/frontend.md)
     jump_extra_db: float = 0.0
     jump_confirm_rounds: int = 4
+    #: ... and never (however consistent) when its pick is less than this over the cross-talk bound (the
+    #: other speakers' leakage + ``crosstalk_margin_db``): a neighbouring band's speaker arriving within a
+    #: chirp pulled tracks early, and the true arrivals that followed were dropped as late
+    jump_crosstalk_db: float = 10.0
     #: the direct path is searched this long before the strongest peak of a window
     first_path_window_s: float = 0.010
     #: ... and may be this much weaker than the strongest peak
@@ -67,9 +73,9 @@ class FrontendConfig:
     #: a round is processed once the envelope covers this long after each speaker's predicted arrival
     #: (i.e. this much audio after the end of its chirp: its main lobe, the late gate and the nearest
     #: reflections for the multi-path fit); a speaker missed last round (or untracked) waits for its whole
-    #: search window plus a chirp length, as does every speaker with None (in TOML: any value over
-    #: ~20 ms, e.g. 1.0). Sets the streaming latency (see docs/frontend.md, accuracy against this tail)
-    lookahead_s: float | None = 0.004
+    #: search window plus a chirp length, as does every speaker with a value over ~20 ms (e.g. 1.0).
+    #: Sets the streaming latency (see docs/frontend.md, accuracy against this tail)
+    lookahead_s: float = 0.004
     #: all arrivals of one round lie within this span (room diagonal / c + latencies); capped at 0.45 period
     max_spread_s: float = 0.060
     #: periods folded to acquire the schedule
@@ -91,3 +97,8 @@ class FrontendConfig:
     max_clipped_fraction: float = 0.001
     #: samples read per block in batch mode
     block_size: int = 1 << 16
+
+    def __post_init__(self) -> None:
+        if not self.lookahead_s >= 0:
+            raise ConfigError(f"[frontend] lookahead_s = {self.lookahead_s!r}, expected >= 0 s "
+                              "(a value over ~20 ms waits for whole search windows)")

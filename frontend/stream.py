@@ -242,8 +242,8 @@ class StreamingDetector:
         streaming alike.
         """
         seg_lo = max(0, (hi - self._n_period) // self.mf.hop_dec - self._floor_start)
-        seg_hi = min(self._floor.shape[1], hi // self.mf.hop_dec + 1, self._grid_cap // self.mf.hop_dec + 1) \
-            - self._floor_start
+        seg_hi = min(self._floor.shape[1], hi // self.mf.hop_dec + 1 - self._floor_start,
+                     self._grid_cap // self.mf.hop_dec + 1 - self._floor_start)
         return float(self._floor[j, seg_lo:seg_hi].max()) if seg_hi > seg_lo else 0.0
 
     # ------------------------------------------------------------------ association
@@ -326,7 +326,7 @@ class StreamingDetector:
         need = []
         for tr, (_, hi) in zip(self._tracks, windows):
             n = hi + self._ahead
-            if la is not None and tr is not None and tr.k == k - 1:
+            if tr is not None and tr.k == k - 1:
                 n = min(n, int(np.ceil((tr.predict(k) + la) / self._dt)) + 1)
             need.append(n)
         return max(need)
@@ -517,9 +517,11 @@ class StreamingDetector:
                 # false pick; believed (and the track moved) only when the next round confirms it
                 pend = self._pending[j]
                 gate = cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1)
-                confirmed = pick.snr_db >= cfg.threshold_db + cfg.jump_extra_db or (
+                # never onto a pick that a neighbour's cross-talk could explain (it would pull the track)
+                clear = region[j, pick.index] >= bound[j, pick.index] * 10 ** (cfg.jump_crosstalk_db / 10)
+                confirmed = clear and (pick.snr_db >= cfg.threshold_db + cfg.jump_extra_db or (
                     pend is not None and k - pend[0] <= cfg.jump_confirm_rounds
-                    and abs(t_s - (pend[1] + (k - pend[0]) * tr.rate_s)) <= gate)
+                    and abs(t_s - (pend[1] + (k - pend[0]) * tr.rate_s)) <= gate))
                 self._pending[j] = (k, t_s)
                 if not confirmed:
                     del preds[j]

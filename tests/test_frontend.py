@@ -43,7 +43,7 @@ def schedule(n_rounds: int, first_s: float = 0.1, drift_ppm: float = 0.0, seed: 
     """(n_rounds, 4) arrival times: speakers 3..42 ms away (fractional samples), moving slowly.
 
     The speakers' chirps do not overlap in time (13 ms apart, chirps 10 ms), so the
-    neighbours' cross-talk (-31 dB) does not touch the noise-free tolerance.
+    neighbours' cross-talk (-28.6 dB) does not touch the noise-free tolerance.
     """
     rng = np.random.default_rng(seed)
     k = np.arange(n_rounds)[:, None]

@@ -53,6 +53,8 @@ from frontend.stream import Arrival  # noqa: E402
 from fgslam.tools.results import read_tum  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
+#: a look-ahead this long means: whole search windows plus a chirp length ('--lookahead-s none')
+WHOLE_WINDOW_S = 1.0
 LONG = Path("/tmp/fgslam-online-10min")
 TARGETS = {"end to end median (ms)": 20.0, "end to end p95 (ms)": 50.0, "speed (x real time)": 50.0,
            "online vs batch, max pose (m)": 0.01}
@@ -67,14 +69,14 @@ def long_recording() -> Path:
     return LONG
 
 
-def _config(lag_s: float | None, block_size: int | None = None, lookahead_s: float | None = -1.0) -> dict:
+def _config(lag_s: float | None, block_size: int | None = None, lookahead_s: float = -1.0) -> dict:
     cfg = load_run_config(None)
     cfg["isam2"].progress = False
     if lag_s is not None:
         cfg["online"].lag_s = lag_s
     if block_size is not None:
         cfg["online"].block_size = block_size
-    if lookahead_s is None or lookahead_s >= 0:
+    if lookahead_s >= 0:
         cfg["frontend"].lookahead_s = lookahead_s
     return cfg
 
@@ -109,7 +111,7 @@ def _memory(rss_mb: list, bootstrap_rounds: int) -> dict:
             "rss_per_1000_rounds_mb": float((after[-1, 1] - after[0, 1]) / max(1, after[-1, 2] - after[0, 2]) * 1000)}
 
 
-def bench(path: Path, speed: float | None, lag_s: float, block_size: int, lookahead_s: float | None) -> dict:
+def bench(path: Path, speed: float | None, lag_s: float, block_size: int, lookahead_s: float) -> dict:
     """End to end: recording -> streaming frontend -> session -> results, then the batch comparison."""
     ds = load_dataset(path)
     cfg = _config(lag_s, block_size, lookahead_s)
@@ -196,7 +198,7 @@ def table(r: dict) -> str:
     ]
     if "end_to_end" in r:
         e2e = r["end_to_end"]
-        ahead = "whole window" if r["lookahead_s"] is None else f"{1e3 * r['lookahead_s']:g}"
+        ahead = "whole window" if r["lookahead_s"] >= WHOLE_WINDOW_S else f"{1e3 * r['lookahead_s']:g}"
         rows += [
             ("block (samples) / lookahead (ms)", f"{r['block_size']} / {ahead}", ""),
             ("end to end median (ms)", f"{e2e['median']:.1f}", f"<= {TARGETS['end to end median (ms)']:g}"),
@@ -239,7 +241,7 @@ def main() -> None:
                     help="[online] lag_s: > 0 = fixed-lag smoother of that lag (default: the config default, 30 s), "
                          "0 = full iSAM2")
     ap.add_argument("--block-size", type=int, default=512, help="samples per audio block (default 512)")
-    ap.add_argument("--lookahead-s", type=lambda v: None if v.lower() == "none" else float(v), default=-1.0,
+    ap.add_argument("--lookahead-s", type=lambda v: WHOLE_WINDOW_S if v.lower() == "none" else float(v), default=-1.0,
                     help="[frontend] lookahead_s, s ('none': whole search windows; default: the config default)")
     ap.add_argument("--replay", action="store_true",
                     help="estimator only: replay the streamed arrivals of an earlier run (or batch-detected ones)")
