@@ -24,7 +24,7 @@ from gtsam.symbol_shorthand import B, H, L, V, X
 from fgslam.backend.pairwise import PairwiseConfig, solve_pairwise
 from fgslam.backend.tdoa_factor import IntervalMeasurements, height_factor, hermite_coefficients, interval_factor
 from fgslam.core.metrics import interpolate_track
-from fgslam.errors import SolverError
+from fgslam.errors import ConfigError, SolverError
 from fgslam.tools.csvtable import write_table
 from fgslam.tools.dataset import Dataset, GroundTruth, Speaker, Tdoa, Track, replace, save_dataset
 
@@ -238,3 +238,10 @@ def test_speaker_box_keeps_unknown_speakers_in_the_installation():
     boxed = solve_pairwise(ds, PairwiseConfig(sigma_m=SIGMA_M, speaker_box_margin_m=margin, marginals=False))
     top = ANCHORS_M[[0, 1, 2, 3, 4, 5, 7], 2].max() + margin
     assert abs(boxed.speakers["A6"][2] - top) <= BOX_TOL_M
+
+
+@pytest.mark.parametrize("key, value", [("sigma_m", 0.0), ("height_sigma_m", -0.1), ("knot_rate_hz", float("nan")),
+                                        ("start_inlier_fraction", 1.5), ("max_iterations", 0)])
+def test_bad_config_names_the_key(key, value):
+    with pytest.raises(ConfigError, match=rf"\[pairwise\] {key} = "):
+        PairwiseConfig(**{key: value})

@@ -30,7 +30,7 @@ from fgslam.backend.tdoa_factor import (IntervalMeasurements, box_factor, height
                                        interval_factor)
 from fgslam.backend.tdoa_init import (initial_speakers, initial_track, range_diff_residuals, refine_position,
                                      search_start)
-from fgslam.errors import SolverError
+from fgslam.errors import ConfigError, SolverError
 from fgslam.estimate import Estimate
 from fgslam.tools.csvtable import FLOAT, read_table
 from fgslam.tools.dataset import Dataset
@@ -78,6 +78,22 @@ class PairwiseConfig:
     height_sigma_m: float = 0.03           # sigma of one downward range sample, m
     height_offset_m: float = 0.0           # prior on c in z = range + c (floor + receiver above the sensor), m
     height_offset_sigma_m: float = 10.0    # its sigma (large: c estimated from the range differences), m
+
+    def __post_init__(self) -> None:
+        for name in ("knot_rate_hz", "output_rate_hz", "accel_psd_m2ps3", "sigma_m", "loss_scale", "bias_sigma_m",
+                     "inlier_window_s", "adapt_window_s", "sigma_max_m", "start_window_s", "start_search_s",
+                     "start_grid_m", "init_window_s", "velocity_prior_sigma_mps", "relative_error_tol",
+                     "isam2_relinearize_threshold", "height_sigma_m", "height_offset_sigma_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"[pairwise] {name} = {getattr(self, name)!r}, expected a positive number")
+        for name in ("max_median_residual_m", "adapt_sigma_rounds", "isam2_bootstrap_s"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"[pairwise] {name} = {getattr(self, name)!r}, expected a number >= 0")
+        if not 0 < self.start_inlier_fraction <= 1:
+            raise ConfigError(f"[pairwise] start_inlier_fraction = {self.start_inlier_fraction!r}, "
+                              "expected a fraction in (0, 1]")
+        if self.max_iterations < 1:
+            raise ConfigError(f"[pairwise] max_iterations = {self.max_iterations!r}, expected at least 1")
 
 
 # --------------------------------------------------------------------------- problem setup
@@ -192,8 +208,6 @@ def _read_heights(ds: Dataset, cfg: PairwiseConfig) -> tuple[np.ndarray, np.ndar
     """Times (h,) s and ranges (h,) m of the downward range file ``height_file`` in the dataset folder."""
     if ds.dimension != 3:
         raise SolverError(f"[pairwise] height_file = '{cfg.height_file}' needs a 3D dataset, got {ds.dimension}D")
-    if cfg.height_sigma_m <= 0 or cfg.height_offset_sigma_m <= 0:
-        raise SolverError("[pairwise] height_sigma_m and height_offset_sigma_m must be positive")
     path = None if ds.root is None else ds.root / cfg.height_file
     if path is None or not path.is_file():
         raise SolverError(f"[pairwise] height_file = '{cfg.height_file}': not found in the dataset folder "
@@ -270,7 +284,7 @@ def _global_priors(ds: Dataset, prob: _Problem, cfg: PairwiseConfig, pairs: np.n
         if spk.position is not None:
             graph.add(point_prior(L(int(j)), spk.position, spk.position_sigma_m))
         elif cfg.speaker_box_margin_m >= 0:
-            # a speaker of the same installation: within the known speakers' box (weak, soft)
+            # a speaker of the same installation: within the known speakers' box (free inside, stiff outside)
             known_m = prob.anchors_m[prob.known]
             graph.add(box_factor(L(int(j)), known_m.min(axis=0) - cfg.speaker_box_margin_m,
                                  known_m.max(axis=0) + cfg.speaker_box_margin_m, 0.01))

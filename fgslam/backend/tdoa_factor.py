@@ -207,6 +207,15 @@ def height_factor(k: int, coef: np.ndarray, range_m: np.ndarray, inv_sigma: floa
         Measured ranges to the floor, m.
     inv_sigma : float
         1 / sample sigma, 1/m.
+    offset_key : int
+        Key of the offset ``c`` (m), a double variable shared by every sample.
+    loss, loss_scale : str, float
+        Robust loss (``"cauchy"``, ``"huber"``, ``"none"``) and its threshold in sigmas.
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        ``n`` whitened, robustified residuals ``(z(t) - range - c) / sigma``.
     """
     n = len(range_m)
     c0, c1, c2, c3 = (coef[:, i:i + 1].copy() for i in range(4))
@@ -230,8 +239,22 @@ def height_factor(k: int, coef: np.ndarray, range_m: np.ndarray, inv_sigma: floa
 
 
 def box_factor(key: int, lo: np.ndarray, hi: np.ndarray, sigma_m: float) -> gtsam.CustomFactor:
-    """Soft bounds on the point ``key`` (d,): the excursion outside ``[lo, hi]`` divided by ``sigma_m``
-    (zero inside), one row per axis."""
+    """Soft bounds on a point variable: its excursion outside a box, one row per axis.
+
+    Parameters
+    ----------
+    key : int
+        Key of a Point2/Point3 variable.
+    lo, hi : ndarray, (d,)
+        Box corners, m.
+    sigma_m : float
+        Sigma of an excursion, m (zero error inside the box).
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        ``d`` residuals ``excursion / sigma_m``.
+    """
     lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
     at = "atPoint3" if len(lo) == 3 else "atPoint2"
 
