@@ -8,7 +8,7 @@ over 10 cm, and speed as multiples of real time in CPU time (``time.process_time
 one thread; batch includes the set-up and reading the FLAC file, streaming the set-up
 and feeding 4096-sample blocks from memory).
 
-Simulated datasets are cached in /tmp/fgslam-bench-cache (delete to regenerate).
+Simulated datasets are cached in /tmp/fgslam-bench-cache/bank-<digest of the chirp bank design>.
 
     python experiments/bench/frontend.py            # full grid, 30 s recordings
     python experiments/bench/frontend.py --quick    # RT60 0.3 / 0.5, SNR 5 dB, 20 s
@@ -29,12 +29,13 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 
 import numpy as np  # noqa: E402
 
-from fgslam.sim import Scenario, simulate  # noqa: E402
+from fgslam.sim import Scenario, bank_digest, simulate  # noqa: E402
 from fgslam.tools.dataset import load_dataset  # noqa: E402
 from frontend.pipeline import FrontendConfig, detect, to_arrivals  # noqa: E402
 from frontend.stream import StreamingDetector  # noqa: E402
 
-CACHE = Path("/tmp/fgslam-bench-cache")
+#: one folder per chirp-bank design, so a changed design is simulated anew
+CACHE = Path("/tmp/fgslam-bench-cache") / f"bank-{bank_digest()}"
 ROOMS = {4: [6.0, 4.5, 3.0], 6: [8.0, 6.0, 3.0]}
 TARGETS = "targets (RT60 <= 0.5 s, SNR >= 5 dB): detection >= 99 %, median <= 5 mm, p95 <= 2 cm, >10 cm <= 0.5 %"
 

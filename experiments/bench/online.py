@@ -1,7 +1,7 @@
 """Benchmark of the online mode: latency, speed, memory, and online vs batch.
 
 A 10-minute simulated recording (``fgslam simulate --seed 5 --duration-s 600``,
-cached in /tmp/fgslam-online-10min) is played through the streaming frontend
+cached in /tmp/fgslam-online-10min-bank-<digest>) is played through the streaming frontend
 and the incremental iSAM2 session as fast as possible on one core
 (``--speed max``), and the final online estimate is compared with a batch
 solve of the same streamed arrivals.
@@ -45,6 +45,7 @@ from fgslam.backend.solve import solve_batch  # noqa: E402
 from fgslam.cli.main import main as fgslam_main  # noqa: E402
 from fgslam.online.run import rss_mb, run_online  # noqa: E402
 from fgslam.runner import load_run_config  # noqa: E402
+from fgslam.sim import bank_digest  # noqa: E402
 from fgslam.online.session import OnlineSession  # noqa: E402
 from fgslam.online.source import OdometryStream  # noqa: E402
 from fgslam.tools.csvtable import read_table  # noqa: E402
@@ -55,7 +56,7 @@ from fgslam.tools.results import read_tum  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 #: a look-ahead this long means: whole search windows plus a chirp length ('--lookahead-s none')
 WHOLE_WINDOW_S = 1.0
-LONG = Path("/tmp/fgslam-online-10min")
+LONG = Path(f"/tmp/fgslam-online-10min-bank-{bank_digest()}")  # one per chirp-bank design
 TARGETS = {"end to end median (ms)": 20.0, "end to end p95 (ms)": 50.0, "speed (x real time)": 50.0,
            "online vs batch, max pose (m)": 0.01}
 

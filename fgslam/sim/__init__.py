@@ -1,6 +1,6 @@
 """Room simulator: pyroomacoustics image-source rooms, moving microphone, drifting odometry."""
 
 from fgslam.sim.scenario import Scenario
-from fgslam.sim.simulate import simulate
+from fgslam.sim.simulate import bank_digest, simulate
 
-__all__ = ["Scenario", "simulate"]
+__all__ = ["Scenario", "bank_digest", "simulate"]

@@ -13,6 +13,7 @@ Truth conventions written by the simulator (all on the recording clock):
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from pathlib import Path
 
@@ -32,6 +33,16 @@ from fgslam.tools.dataset import (Arrivals, Audio, Dataset, Emission, GroundTrut
 from frontend.chirps import design_bank
 
 log = logging.getLogger(__name__)
+
+
+def bank_digest(max_speakers: int = 8) -> str:
+    """Short digest of the default chirp banks for 1..``max_speakers`` speakers.
+
+    It changes whenever the bank design does, so caches of simulated datasets
+    (the benchmarks') can carry it in their path and never mix two designs.
+    """
+    banks = [design_bank(n) for n in range(1, max_speakers + 1)]
+    return hashlib.sha1(repr(banks).encode()).hexdigest()[:8]
 
 
 def place_speakers(sc: Scenario, rng: np.random.Generator) -> np.ndarray:
