@@ -329,3 +329,41 @@ def test_snr_weighting_scales_sigma_by_amplitude_ratio():
     assert np.allclose(problem.arrival_scale, expected)
     spk, traj = _errors(ds, solve_batch(ds, {"graph": cfg}))
     assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M
+
+
+def _late_weights_at_solution(ds):
+    """The problem and its late-side weights fitted at the batch solution (offsets: each round's median residual)."""
+    est = solve_batch(ds, {})
+    problem = Problem(ds, build_rounds(ds), GraphConfig())
+    K = len(problem.rounds)
+    st = State(est.position_m, est.yaw_rad, np.array([est.speakers[s.id] for s in ds.speakers]), np.zeros(K),
+               np.zeros(len(ds.speakers)))
+    res = problem.residuals(st)
+    i = problem.rounds.round_idx[problem.m_idx]
+    st.bias_m = -np.array([np.median(res[i == k]) for k in range(K)])
+    problem.refit_noise(st)
+    return est, problem, st, problem.fit_late_weights(st)
+
+
+def test_late_side_kernel_only_on_one_sided_tails():
+    # symmetric (Gaussian) noise: the late side keeps the configured kernel
+    ds, _ = make_dataset(SyntheticConfig(seed=6, duration_s=20.0, arrival_sigma_s=30e-6, known_speakers=2,
+                                         start_prior_sigma_m=0.005))
+    clean = ds.arrivals.t_s.copy()
+    _, problem, _, changed = _late_weights_at_solution(ds)
+    assert not changed and np.all(problem.late_scale == 1.0)
+    # 30 % of the arrivals late by an exponential delay (mean 3 cm, 3 sigma): late arrivals get the narrower
+    # kernel, a sigma factor in [1, robust_k / late_robust_k]; early ones none
+    rng = np.random.default_rng(6)
+    ds.arrivals.t_s = clean + (rng.random(len(clean)) < 0.3) * rng.exponential(0.03 / ds.speed_of_sound_mps,
+                                                                                len(clean))
+    est, problem, st, changed = _late_weights_at_solution(ds)
+    assert changed
+    res, scale = problem.residuals(st), problem.late_scale[problem.m_idx]
+    sigma = problem.speaker_sigma_m[problem.rounds.speaker[problem.m_idx]]
+    cfg = GraphConfig()
+    assert np.all(scale[res >= 0] == 1.0) and np.all(scale >= 1.0)
+    assert scale.max() <= cfg.robust_k / cfg.late_robust_k + 1e-12
+    assert np.all(scale[res < -3 * sigma] > 1.8)  # 3 sigma late: Cauchy weight ratio (1 + 36) / (1 + 9)
+    spk, traj = _errors(ds, est)
+    assert spk < 1.5 * ROBUST_TOL_M and traj < ROBUST_TOL_M

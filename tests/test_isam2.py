@@ -12,6 +12,10 @@ to be unique and close to the truth. Tolerances (physical units):
 * without odometry (the within-round motion of each round recomputed from
   both neighbours once the next round is in, its arrival factors replaced) and
   after a forced re-bootstrap: within ``VS_BATCH_M`` of batch;
+* the noise refit at the end (per-speaker sigmas and late-side weights from the
+  residuals, as the batch does; arrival factors still in the solver replaced),
+  with 1 cm timing noise and 30 % late picks: within ``REFIT_VS_BATCH_M`` = 5 mm of
+  batch (without the refit 5.7 mm full, 11 mm with the 30 s lag);
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -37,6 +41,7 @@ from frontend.stream import Arrival
 SIGMA_UM = 100.0
 VS_BATCH_M = 0.01
 SAME_LOOP_M = 0.005
+REFIT_VS_BATCH_M = 0.005
 QUIET = Isam2Config(progress=False)
 
 
@@ -117,3 +122,23 @@ def test_bad_isam2_config_gets_a_clear_error():
         Isam2Config(segment_rounds=-5)
     with pytest.raises(ConfigError, match="wildfire_threshold"):
         Isam2Config(wildfire_threshold=0.0)
+
+
+def _late_picks(seed: int, duration_s: float):
+    """1 cm timing noise, 30 % of the arrivals late by an exponential delay (mean 3 cm): one-sided tails."""
+    ds, _ = make_dataset(SyntheticConfig(seed=seed, duration_s=duration_s, arrival_sigma_s=30e-6, known_speakers=2,
+                                         start_prior_sigma_m=0.005))
+    a, rng = ds.arrivals, np.random.default_rng(seed)
+    a.t_s = a.t_s + (rng.random(len(a.t_s)) < 0.3) * rng.exponential(0.03 / ds.speed_of_sound_mps, len(a.t_s))
+    return ds
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 30.0])
+def test_noise_refit_at_finish_ends_within_5mm_of_batch(lag_s):
+    # the batch refits the per-speaker noise and the late-side weights on its solution; the tracker does the
+    # same at finish, replacing the arrival factors still in the solver (with segments: rekeyed ones)
+    ds = _late_picks(6, 20.0)
+    batch = solve_batch(ds, {})
+    est = solve_isam2(ds, {"isam2": dataclasses.replace(QUIET, lag_s=lag_s, segment_rounds=50)})
+    assert est.info["noise_refit_passes"] >= 1 and est.info["rebootstraps"] == 0
+    assert _largest_difference(est, batch) < REFIT_VS_BATCH_M

@@ -41,6 +41,14 @@ log = logging.getLogger(__name__)
 
 TIGHT_SIGMA = 1e-4  #: sigma of priors that fix a gauge or an exactly known value (m or rad)
 LINK_SIGMA_M = 1e-5  #: sigma of the exact link C = B + D, m
+#: reweighting passes for the late-side kernel (``late_robust_k``) after the first noise refit; each pass
+#: solves again (batch: LM; iSAM2: at the end, the window's arrival factors replaced)
+LATE_PASSES = 1
+#: the late-side kernel applies when the share of residuals beyond LATE_TAIL sigmas on the late side exceeds
+#: LATE_RATIO times that on the early side plus LATE_EXCESS (Gaussian noise: 0.13 % on either side)
+LATE_TAIL = 3.0
+LATE_RATIO = 1.5
+LATE_EXCESS = 0.005
 
 
 @dataclass
@@ -50,6 +58,10 @@ class GraphConfig:
     range_sigma_m: float = 0.003
     robust: Literal["huber", "cauchy", "none"] = "cauchy"
     robust_k: float = 1.0
+    #: kernel width (in sigmas) for late arrivals -- measured range longer than predicted, as an echo or a
+    #: late pick always is; early ones keep ``robust_k``. 0: symmetric. Applied by reweighting at the
+    #: solution (:meth:`Problem.fit_late_weights`), see docs/backend.md, "Late arrivals"
+    late_robust_k: float = 0.5
     noise_from_residuals: bool = True
     snr_weighting: bool = False
     max_range_sigma_m: float = 0.1
@@ -82,6 +94,9 @@ class GraphConfig:
             v = getattr(self, name)
             if v is not None and v < 0:
                 raise ConfigError(f"[graph] {name} = {v!r}, expected a number >= 0")
+        if not self.late_robust_k >= 0:
+            raise ConfigError(f"[graph] late_robust_k = {self.late_robust_k!r}, expected 0 (off) or a positive "
+                              "number")
         if self.motion_model not in ("constant_velocity", "random_walk"):
             raise ConfigError(f"[graph] motion_model = {self.motion_model!r}, expected 'constant_velocity' or "
                               "'random_walk'")
@@ -145,6 +160,8 @@ class Problem:
         self.speaker_sigma_m = np.full(self.J, cfg.range_sigma_m)
         #: per-arrival sigma factor (M,) from the frontend's SNR (1 without it), see :meth:`_snr_scale`
         self.arrival_scale = self._snr_scale()
+        #: per-arrival sigma factor (M,) of the late-side kernel, 1 until :meth:`fit_late_weights`
+        self.late_scale = np.ones(len(rounds.range_m))
         self._noise_cache: dict = {}
         #: the initial windows use Huber: convex, so a far-off start cannot let a speaker run away
         #: (a redescending kernel such as Cauchy gives far residuals almost no weight)
@@ -210,7 +227,8 @@ class Problem:
 
     def range_noise(self, m: int, j: int):
         """Robust noise model of arrival ``m`` (speaker ``j``): the speaker's sigma times the SNR factor."""
-        q = round(float(self.arrival_scale[m]), 2)  # 1 % steps: few distinct models to build
+        late = self.late_scale[m] if m < len(self.late_scale) else 1.0  # rounds added later: none yet
+        q = round(float(self.arrival_scale[m] * late), 2)  # 1 % steps: few distinct models to build
         key = (j, q)
         noise = self._noise_cache.get(key)
         if noise is None:
@@ -276,6 +294,48 @@ class Problem:
         log.info("range sigma per speaker from the residuals: %s mm",
                  ", ".join(f"{self.ds.speakers[j].id} {1e3 * sigma[j]:.1f}" for j in np.nonzero(self.active)[0]))
         return changed
+
+    def fit_late_weights(self, st: State, n: int | None = None) -> bool:
+        """Sigma factors giving late arrivals the narrower kernel ``late_robust_k`` at ``st``; True when changed.
+
+        An echo or a late pick is always later than the direct path: the
+        residual ``|x - s| + b - z`` of such an arrival is negative, while an
+        early error is timing noise. GTSAM's kernels are symmetric, so the
+        asymmetry is one reweighting step: an arrival with residual ``r < 0``
+        gets its sigma scaled by ``sqrt(w_k(r) / w_late(r))`` (the ratio of the
+        configured kernel's weight to a Cauchy's of width ``late_robust_k``), so
+        that at ``st`` its weight is the late kernel's. The factor lies in
+        ``[1, robust_k / late_robust_k]``; early arrivals keep 1. Only when the
+        tails are one-sided (:data:`LATE_TAIL`, :data:`LATE_RATIO`,
+        :data:`LATE_EXCESS`), else every factor is 1: on symmetric noise a
+        narrower late side would only bias the ranges early.
+        """
+        kl = self.cfg.late_robust_k
+        if kl <= 0 or self.cfg.robust == "none":
+            return False
+        m = self.m_idx if n is None else self.m_idx[self.rounds.round_idx[self.m_idx] < n]
+        sigma = self.speaker_sigma_m[self.rounds.speaker[m]] * self.arrival_scale[m]
+        res = self.residuals(st, n)
+        u = np.abs(res) / sigma
+        k = self.cfg.robust_k
+        w = 1.0 / (1.0 + (u / k) ** 2) if self.cfg.robust == "cauchy" else np.minimum(1.0, k / np.maximum(u, 1e-12))
+        w_late = 1.0 / (1.0 + (u / kl) ** 2)
+        late = res < 0
+        scale = np.where(late, np.sqrt(np.maximum(w / w_late, 1.0)), 1.0)
+        # only where the tails are one-sided (echoes, late picks): on symmetric noise the narrower late
+        # side would only bias the ranges early and cost precision
+        tail_late, tail_early = np.mean(late & (u > LATE_TAIL)), np.mean(~late & (u > LATE_TAIL))
+        if not tail_late > LATE_RATIO * tail_early + LATE_EXCESS:
+            scale[:] = 1.0
+        log.info("late arrivals: %.1f %% beyond %g sigma (early: %.1f %%), late-side kernel %s", 100 * tail_late,
+                 LATE_TAIL, 100 * tail_early, "on" if scale.max() > 1 else "off")
+        old = np.ones(len(self.rounds.range_m))  # the rounds may have grown since the last fit (online)
+        old[:len(self.late_scale)] = self.late_scale[:len(old)]
+        old = old[m]
+        self.late_scale = np.ones(len(self.rounds.range_m))
+        self.late_scale[m] = scale
+        self._noise_cache = {}
+        return not np.allclose(old, scale, atol=0.05)
 
     def start_position(self, st: State) -> np.ndarray:
         """Receiver position at the start prior's time in the frame of ``st``."""

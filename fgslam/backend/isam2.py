@@ -36,7 +36,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, D, L, S, X
 
-from fgslam.backend.graph import GraphConfig, Problem, State
+from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State
 from fgslam.backend.init import InitConfig, propagate
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
@@ -176,6 +176,7 @@ class Isam2Tracker:
         self.update_cpu_ms: list[float] = []  # its CPU time (this process), the cost on a shared machine
         self.predict_ms: list[float] = []
         self.rebootstraps = 0
+        self.refit_passes = 0  # noise refits at finish that changed the model (:meth:`refit_noise`)
         self.frozen = 0  # rounds [0, frozen) read for the last time (marginalised, or about to be)
         #: speaker segments (full iSAM2 only): segment c > 0 holds L(c*J + j) and D(c*J + j) for L(j), D(j)
         self.segment_rounds = acfg.segment_rounds if self.lag_s <= 0 else 0
@@ -184,6 +185,8 @@ class Isam2Tracker:
         self._rekey: dict[int, int] = {}
         #: the last added round, its arrival factors' indices in the solver and in graph_all
         self._arrivals_prev: tuple[int, list[int], list[int]] | None = None
+        #: every round's arrival factors: their indices in the solver and in graph_all (for :meth:`refit_noise`)
+        self._arrival_idx: dict[int, tuple[list[int], list[int]]] = {}
 
     # ------------------------------------------------------------------ the loop
     def bootstrap(self, st: State, n: int) -> None:
@@ -207,6 +210,12 @@ class Isam2Tracker:
         self.n_rounds = self.bootstrap_rounds = n
         self.frozen = 0
         self._start(graph, values, lambda: problem.weak_priors(self.st, n, 10.0))
+        self._arrival_idx = {}
+        for k in range(graph.size()):  # a fresh solver numbers the factors as the graph does
+            if self._is_arrival(graph.at(k)):
+                solver_idx, pos = self._arrival_idx.setdefault(gtsam.Symbol(graph.at(k).keys()[0]).index(), ([], []))
+                solver_idx.append(k)
+                pos.append(k)
 
     def add_round(self, i: int) -> None:
         """Predict round ``i`` (the next one) from the latest estimate, add it with one update, read it."""
@@ -253,10 +262,15 @@ class Isam2Tracker:
             self.frozen = 0
             self._start(self.graph_all, cur, lambda: problem.weak_priors(st, i + 1, 10.0))
             idx = list(range(base, base + n_new))  # a fresh solver numbers the factors as graph_all does
+            self._arrival_idx = {r: (list(a), list(a)) for r, (_, a) in self._arrival_idx.items()}
         else:
             self._push(g, n_new, refresh)
+            if refresh:  # round i-1's arrival factors were replaced: their new indices in the solver
+                self._arrival_idx[i - 1] = ([int(idx[n_new + k]) for k in range(redo.size())],
+                                            self._arrivals_prev[2])
         # where round i's arrival factors are: in the solver, in graph_all
         self._arrivals_prev = (i, [int(idx[k]) for k in mine], [base + k for k in mine])
+        self._arrival_idx[i] = (self._arrivals_prev[1], self._arrivals_prev[2])
         self.update_ms.append(1e3 * (time.perf_counter() - tu))
         self.update_cpu_ms.append(1e3 * (time.process_time() - tc))
         self.n_rounds = i + 1
@@ -290,6 +304,7 @@ class Isam2Tracker:
     def finish(self) -> gtsam.Values:
         """Final iterations; the estimate of every round so far and of the speakers and latencies.
 
+        First the noise model is refitted as the batch does (:meth:`refit_noise`).
         Full iSAM2: up to ``final_iterations`` relinearisations of every factor
         with a full back-substitution, each kept only while it lowers the error
         of the whole graph (an undamped Gauss-Newton step on robust costs can
@@ -297,6 +312,7 @@ class Isam2Tracker:
         marginalised rounds keep their last estimate.
         """
         n = self.n_rounds
+        self.refit_passes += self.refit_noise()
         if self.lag_s > 0:
             for _ in range(self.acfg.final_iterations):
                 self.isam.update()
@@ -316,6 +332,78 @@ class Isam2Tracker:
             self.isam.update(self.graph_all, result)
             result = self.isam.calculateBestEstimate()
         return result
+
+    def refit_noise(self) -> int:
+        """The batch solve's noise model at the current estimate; the number of passes that changed it.
+
+        As :func:`fgslam.backend.solve.batch_refine` does after its first solve:
+        each speaker's range sigma from the residuals of every round so far,
+        the late-side kernel's weights (``[graph] late_robust_k``), and without
+        odometry the motion within each round from the track; then the arrival
+        factors of the rounds still in the solver are replaced by ones with that
+        model (one update) and iterated (``final_iterations``). Up to
+        ``1 + LATE_PASSES`` passes, as the batch. Marginalised rounds keep the
+        model they were solved with. Run by :meth:`finish`; the rounds added
+        after it use the new model too.
+        """
+        problem, n = self.problem, self.n_rounds
+        passes = 0
+        for p in range(LATE_PASSES + 1):
+            st = problem.state(self.current(self.st, n), n, self.st)
+            changed = problem.refit_noise(st, n) if p == 0 else False
+            changed = problem.fit_late_weights(st, n) or changed
+            if not (changed or (p == 0 and not problem.has_odometry)):
+                break
+            passes += 1
+            est = self.isam.calculateEstimate()
+            live = [i for i in sorted(self._arrival_idx) if i < n and est.exists(X(i))]
+            if not live:
+                break
+            problem.velocity_offsets(st, live[0], n)
+            g, remove, where = gtsam.NonlinearFactorGraph(), [], []
+            for i in live:
+                solver_idx, pos = self._arrival_idx[i]
+                new = self._arrival_factors(i)
+                for k in range(new.size()):
+                    old_keys = list(self.graph_all.at(pos[k]).keys())  # the segment's speaker keys
+                    f = new.at(k)
+                    g.push_back(f if list(f.keys()) == old_keys else f.rekey(old_keys))
+                remove += solver_idx
+                where.append((i, len(pos)))
+            a = 0
+            for i, cnt in where:
+                pos = self._arrival_idx[i][1]
+                for k in range(cnt):
+                    self.graph_all.replace(pos[k], g.at(a + k))
+                a += cnt
+            cur = self.current(self.st, n)
+            try:
+                if self.lag_s <= 0:
+                    idx = list(self.isam.update(g, gtsam.Values(), remove).getNewFactorsIndices())
+                else:
+                    self.isam.update(g, gtsam.Values(), self._timestamps(gtsam.Values(), n - 1), remove)
+                    idx = list(self.isam.getISAM2Result().getNewFactorsIndices())
+            except RuntimeError as exc:
+                # the exchange left iSAM2 indeterminate: a batch solve of everything with the new model
+                self.rebootstraps += 1
+                log.warning("iSAM2 noise refit failed (%s); re-bootstrapping with a batch solve", _one_line(exc, 100))
+                cur, _ = levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
+                                             lambda: problem.weak_priors(st, n, 10.0), "iSAM2 re-bootstrap")
+                self.st = self._merge(self.st, cur, n)
+                self.frozen = 0
+                self._start(self.graph_all, cur, lambda: problem.weak_priors(self.st, n, 10.0))
+                self._arrival_idx = {r: (list(q), list(q)) for r, (_, q) in self._arrival_idx.items()}
+            else:
+                a = 0
+                for i, cnt in where:
+                    self._arrival_idx[i] = ([int(x) for x in idx[a:a + cnt]], self._arrival_idx[i][1])
+                    a += cnt
+            if self._arrivals_prev is not None and self._arrivals_prev[0] in self._arrival_idx:
+                self._arrivals_prev = (self._arrivals_prev[0], *self._arrival_idx[self._arrivals_prev[0]])
+            for _ in range(self.acfg.final_iterations):
+                self.isam.update()
+            log.info("iSAM2: noise model refitted, arrival factors of %d rounds replaced", len(live))
+        return passes
 
     # ------------------------------------------------------------------ speaker segments
     def _globals(self) -> list[tuple[int, int]]:
@@ -480,6 +568,7 @@ class Isam2Tracker:
         return {"lag_s": self.lag_s, "marginalised_rounds": self.frozen if self.lag_s > 0 else 0,
                 "speaker_segments": self.segment + 1,
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
+                "noise_refit_passes": self.refit_passes,
                 **update_stats(self.update_ms),
                 "update_cpu_ms": update_stats(self.update_cpu_ms)["update_ms"],
                 "predict_ms_median": float(np.median(self.predict_ms)) if self.predict_ms else 0.0}

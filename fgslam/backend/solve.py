@@ -17,7 +17,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from tqdm import tqdm
 
-from fgslam.backend.graph import GraphConfig, Problem, State
+from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State
 from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import Isam2Config, Isam2Tracker
 from fgslam.backend.measurements import build_rounds
@@ -86,9 +86,11 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
 
     ``frame`` is the state whose first pose fixes the gauge (:meth:`Problem.frame_factors`).
     After the first solve, each speaker's range sigma is refitted from the
-    residuals and, without odometry, the motion within each round is taken from
-    the solved track (constant velocity); when that changes the model, LM runs
-    again. Returns the final graph, the solution, it as a :class:`State`, and the LM info
+    residuals, the late-side kernel's weights are fitted
+    (:meth:`Problem.fit_late_weights`) and, without odometry, the motion within
+    each round is taken from the solved track (constant velocity); when that
+    changes the model, LM runs again; then up to ``LATE_PASSES`` more
+    reweightings, each with LM. Returns the final graph, the solution, it as a :class:`State`, and the LM info
     (with ``build_s``, the time spent building graphs).
     """
     K = len(problem.rounds)
@@ -99,9 +101,13 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     result, info = levenberg_marquardt(graph, values, gcfg.max_iterations, gcfg.relative_tol,
                                        lambda: problem.weak_priors(frame, K, 10.0), "batch solve", ordering)
     final = problem.state(result, K, frame)
-    if problem.refit_noise(final) or not problem.has_odometry:
-        # per-speaker noise from the residuals, and without odometry the motion within each round from
-        # the solved track (constant velocity); then solve again
+    for p in range(LATE_PASSES + 1):
+        # per-speaker noise from the residuals (first pass), the late-side kernel's weights, and without
+        # odometry the motion within each round from the solved track (constant velocity); then solve again
+        changed = problem.refit_noise(final) if p == 0 else False
+        changed = problem.fit_late_weights(final) or changed
+        if not (changed or (p == 0 and not problem.has_odometry)):
+            break
         problem.velocity_offsets(final, 0, K)
         tb = time.perf_counter()
         graph = problem.round_factors(0, K)
