@@ -23,8 +23,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from fgslam.backend.graph import GraphConfig, Problem
-from fgslam.backend.graph import State
+from fgslam.backend.graph import GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import align_yaw, line_ransac, refine_ring, ring_search
 from fgslam.backend.measurements import build_rounds
 from fgslam.backend.solve import Isam2Config, solve_batch, solve_isam2
@@ -312,7 +311,7 @@ def test_constant_velocity_factor_is_the_second_difference():
     for i in range(3):
         v.insert(gtsam.symbol_shorthand.X(i), gtsam.Pose2(x[i, 0], x[i, 1], 0.0))
     dv = (x[2] - x[1]) / (t[2] - t[1]) - (x[1] - x[0]) / (t[1] - t[0])
-    sigma = GraphConfig().motion_accel_mps2 * np.sqrt(0.5 * (t[2] - t[0]))
+    sigma = np.sqrt(GraphConfig().motion_accel_psd_m2ps3 * (t[2] - t[0]) / 3)  # WNOA: q (dt1 + dt2) / 3
     assert abs(f.error(v) - 0.5 * (dv ** 2).sum() / sigma ** 2) < 1e-9
 
 
@@ -367,3 +366,17 @@ def test_late_side_kernel_only_on_one_sided_tails():
     assert np.all(scale[res < -3 * sigma] > 1.8)  # 3 sigma late: Cauchy weight ratio (1 + 36) / (1 + 9)
     spk, traj = _errors(ds, est)
     assert spk < 1.5 * ROBUST_TOL_M and traj < ROBUST_TOL_M
+
+
+def test_pose_sigmas_are_per_map_axis():
+    # body-frame covariance (x 1 cm, y 2 cm) of a pose facing +y: in the map frame x and y swap
+    cov2 = np.diag([1e-4, 4e-4, 1e-6])
+    np.testing.assert_allclose(position_sigma_m(gtsam.Pose2(1.0, 2.0, np.pi / 2), cov2), [0.02, 0.01], atol=1e-12)
+    cov3 = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 4e-4, 9e-4])
+    pose3 = gtsam.Pose3(gtsam.Rot3.Yaw(np.pi / 2), gtsam.Point3(0.0, 0.0, 1.0))
+    np.testing.assert_allclose(position_sigma_m(pose3, cov3), [0.02, 0.01, 0.03], atol=1e-12)
+
+
+def test_max_range_sigma_below_range_sigma_is_refused():
+    with pytest.raises(ConfigError, match=r"max_range_sigma_m = 0.001, expected >= range_sigma_m"):
+        GraphConfig(range_sigma_m=0.003, max_range_sigma_m=0.001)

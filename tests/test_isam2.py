@@ -99,7 +99,7 @@ def test_without_odometry_and_after_a_failed_update(monkeypatch, lag_s):
 
 
 def test_online_session_runs_the_loop_of_solve_isam2(ds40):
-    sections = {"isam2": QUIET, "online": OnlineConfig(lag_s=10.0, final_polish=False)}
+    sections = {"isam2": dataclasses.replace(QUIET, lag_s=10.0), "online": OnlineConfig(final_polish=False)}
     session = OnlineSession(ds40, sections, OdometryStream(ds40.odometry))
     arr = ds40.arrivals
     order = np.lexsort((arr.speaker, arr.round))
@@ -122,6 +122,14 @@ def test_bad_isam2_config_gets_a_clear_error():
         Isam2Config(segment_rounds=-5)
     with pytest.raises(ConfigError, match="wildfire_threshold"):
         Isam2Config(wildfire_threshold=0.0)
+    with pytest.raises(ConfigError, match=r"\[isam2\] final_relinearizations = -1"):
+        Isam2Config(final_relinearizations=-1)
+
+
+def test_a_lag_shorter_than_three_rounds_is_refused(ds40):
+    # the clock and velocity factors span three rounds: a shorter window would re-bootstrap every round
+    with pytest.raises(ConfigError, match=r"\[isam2\] lag_s = 0.15, expected 0 \(full iSAM2\) or at least 3"):
+        solve_isam2(ds40, {"isam2": dataclasses.replace(QUIET, lag_s=0.15)})
 
 
 def _late_picks(seed: int, duration_s: float):

@@ -77,7 +77,8 @@ class GraphConfig:
     odometry_floor_rad: float = 0.002
     motion_sigma_mps: float = 1.0
     motion_model: Literal["constant_velocity", "random_walk"] = "constant_velocity"
-    motion_accel_mps2: float = 1.0
+    #: white-noise-on-acceleration power spectral density q without odometry, m^2/s^3
+    motion_accel_psd_m2ps3: float = 1.5
     min_speaker_arrivals: int = 10
     max_speaker_sigma_m: float = 1.0
     max_iterations: int = 100
@@ -86,7 +87,7 @@ class GraphConfig:
 
     def __post_init__(self) -> None:
         for name in ("range_sigma_m", "robust_k", "clock_sigma_m", "latency_prior_m", "odometry_floor_m",
-                     "odometry_floor_rad", "motion_sigma_mps", "motion_accel_mps2", "max_speaker_sigma_m",
+                     "odometry_floor_rad", "motion_sigma_mps", "motion_accel_psd_m2ps3", "max_speaker_sigma_m",
                      "max_range_sigma_m"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[graph] {name} = {getattr(self, name)!r}, expected a positive number")
@@ -97,6 +98,9 @@ class GraphConfig:
         if not self.late_robust_k >= 0:
             raise ConfigError(f"[graph] late_robust_k = {self.late_robust_k!r}, expected 0 (off) or a positive "
                               "number")
+        if self.max_range_sigma_m < self.range_sigma_m:
+            raise ConfigError(f"[graph] max_range_sigma_m = {self.max_range_sigma_m!r}, expected >= range_sigma_m "
+                              f"= {self.range_sigma_m!r}")
         if self.motion_model not in ("constant_velocity", "random_walk"):
             raise ConfigError(f"[graph] motion_model = {self.motion_model!r}, expected 'constant_velocity' or "
                               "'random_walk'")
@@ -456,12 +460,17 @@ class Problem:
         return not self.has_odometry and self.cfg.motion_model == "constant_velocity"
 
     def velocity_factor(self, i: int) -> gtsam.LinearContainerFactor:
-        """White noise on acceleration: ``(x_i - x_{i-1})/dt1 - (x_{i-1} - x_{i-2})/dt2 ~ N(0, q (dt1 + dt2)/2)``.
+        """White noise on acceleration: ``(x_i - x_{i-1})/dt1 - (x_{i-1} - x_{i-2})/dt2 ~ N(0, q (dt1 + dt2)/3)``.
 
-        The positions' second difference is linear in the translations. The heading
-        is held (without odometry it is not observed), so the pose tangent at the
-        identity is the translation itself, and the factor is an exact linear
-        factor around identity poses: no Python callback in the optimiser.
+        The variance is that of the difference of the two mean velocities under
+        acceleration white noise of PSD ``q`` (``motion_accel_psd_m2ps3``).
+
+        The positions' second difference is linear in the translations. Without
+        odometry the heading is not observed and every pose's heading is held at 0
+        (:meth:`frame_factors`, tight heading terms in :meth:`motion_factor`); at
+        heading 0 the pose's local coordinates about the identity are its
+        translation exactly, so this is an exact linear factor about identity poses
+        (no Python callback in the optimiser). About any other heading it would not be.
         """
         r, d = self.rounds, self.d
         dt1, dt2 = float(r.t_s[i] - r.t_s[i - 1]), float(r.t_s[i - 1] - r.t_s[i - 2])
@@ -477,7 +486,7 @@ class Problem:
             blk = np.zeros((d, dim))
             blk[:, cols] = a * np.eye(d)
             args += [k, blk]
-        sigma = self.cfg.motion_accel_mps2 * np.sqrt(0.5 * (dt1 + dt2))
+        sigma = np.sqrt(self.cfg.motion_accel_psd_m2ps3 * (dt1 + dt2) / 3.0)
         return gtsam.LinearContainerFactor(
             gtsam.JacobianFactor(*args, np.zeros(d), gtsam.noiseModel.Isotropic.Sigma(d, sigma)), self._zero)
 
@@ -515,7 +524,9 @@ class Problem:
         """
         g = gtsam.NonlinearFactorGraph()
         d = self.d
-        x0 = self.pose(st.position_m[0], st.yaw_rad[0])
+        # without odometry the heading is not observed (an omnidirectional microphone): it is held at 0,
+        # where the constant-velocity factor's linearisation about identity poses is exact
+        x0 = self.pose(st.position_m[0], st.yaw_rad[0] if self.has_odometry else 0.0)
         if self.start_delta is not None:
             g.add(_between(X(0), S(0), self.start_delta, d, TIGHT_SIGMA))
         if frame == "odometry":
@@ -579,6 +590,20 @@ def _robust(cfg: GraphConfig, base):
     est = (gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k) if cfg.robust == "huber"
            else gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k))
     return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def position_sigma_m(pose: gtsam.Pose2 | gtsam.Pose3, cov: np.ndarray) -> list[float]:
+    """Map-frame position sigmas (d,) m of a pose from its marginal covariance.
+
+    GTSAM's pose covariances are in the pose's tangent space, whose
+    translation axes are the body axes; rotated into the map frame,
+    ``R Sigma_t R^T``, so the sigmas are per map axis.
+    """
+    if isinstance(pose, gtsam.Pose2):
+        rot, cov_t = pose.rotation().matrix(), cov[:2, :2]
+    else:
+        rot, cov_t = pose.rotation().matrix(), cov[3:, 3:]
+    return np.sqrt(np.diag(rot @ cov_t @ rot.T)).tolist()
 
 
 def point_prior(key: int, p: np.ndarray, sigma: float) -> gtsam.NonlinearFactor:

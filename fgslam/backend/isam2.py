@@ -36,13 +36,15 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, D, L, S, X
 
-from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State
+from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, propagate
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
 
 log = logging.getLogger(__name__)
 
+#: the shortest fixed lag, in emission periods (the clock and velocity factors span three rounds)
+MIN_LAG_PERIODS = 3
 TIE_SIGMA_M = 1e-5  #: sigma of the equality between a speaker's (or latency's) variables of consecutive segments
 
 
@@ -80,10 +82,11 @@ class Isam2Config:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if (self.bootstrap_rounds < 0 or self.relinearize_skip < 1 or self.final_iterations < 0
-                or self.final_relinearizations < 0 or self.segment_rounds < 0):
-            raise ConfigError("[isam2] bootstrap_rounds, segment_rounds and final_iterations must be >= 0, "
-                              "relinearize_skip >= 1")
+        for name in ("bootstrap_rounds", "final_iterations", "final_relinearizations", "segment_rounds"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"[isam2] {name} = {getattr(self, name)!r}, expected an integer >= 0")
+        if self.relinearize_skip < 1:
+            raise ConfigError(f"[isam2] relinearize_skip = {self.relinearize_skip!r}, expected an integer >= 1")
         for name in ("relinearize_threshold", "relinearize_threshold_rad", "relinearize_threshold_global",
                      "wildfire_threshold"):
             if not getattr(self, name) > 0:
@@ -158,6 +161,11 @@ class Isam2Tracker:
     def __init__(self, problem: Problem, gcfg: GraphConfig, icfg: InitConfig, acfg: Isam2Config):
         self.problem, self.gcfg, self.acfg = problem, gcfg, acfg
         self.lag_s = acfg.lag_s
+        # the clock and velocity factors reach two rounds back: those must still be in the window
+        min_lag_s = MIN_LAG_PERIODS * problem.ds.emission.period_s
+        if 0 < self.lag_s < min_lag_s:
+            raise ConfigError(f"[isam2] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or at least "
+                              f"{MIN_LAG_PERIODS} emission periods ({min_lag_s:g} s)")
         self._one = InitConfig(**{**icfg.__dict__, "block_rounds": 1})  # predictions: one round at a time
         self.params = gtsam.ISAM2Params()
         self.params.setRelinearizeThreshold(relinearize_thresholds(problem.d, acfg))
@@ -315,12 +323,20 @@ class Isam2Tracker:
         self.refit_passes += self.refit_noise()
         if self.lag_s > 0:
             for _ in range(self.acfg.final_iterations):
-                self.isam.update()
+                try:
+                    self.isam.update()
+                except RuntimeError as exc:  # keep the last estimate: it is the smoother's own
+                    log.warning("iSAM2 final iteration failed (%s); keeping the last estimate", _one_line(exc, 100))
+                    break
             return self.current(self.st, n)
         result = self.isam.calculateBestEstimate()  # full back-substitution, no wildfire threshold
         err = self.graph_all.error(result)
         for _ in range(self.acfg.final_iterations):
-            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+            try:
+                self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+            except RuntimeError as exc:
+                log.warning("iSAM2 final iteration failed (%s); keeping the last estimate", _one_line(exc, 100))
+                break
             cand = self.isam.calculateBestEstimate()
             e = self.graph_all.error(cand)
             if not e < err:
@@ -558,10 +574,14 @@ class Isam2Tracker:
         """Marginal position sigmas (d,) m of every round (full iSAM2 only; None with a lag)."""
         if self.lag_s > 0:
             return None
-        d = self.problem.d
-        return [np.sqrt(np.diag(self.isam.marginalCovariance(X(i))))[-d:].tolist() if d == 3
-                else np.sqrt(np.diag(self.isam.marginalCovariance(X(i))))[:2].tolist()
-                for i in range(self.n_rounds)]
+        at = self.isam.calculateEstimatePose3 if self.problem.d == 3 else self.isam.calculateEstimatePose2
+        out: list = []
+        for i in range(self.n_rounds):
+            try:
+                out.append(position_sigma_m(at(X(i)), self.isam.marginalCovariance(X(i))))
+            except RuntimeError:  # not determined: no sigma rather than a crash
+                out.append(None)
+        return out
 
     def info(self) -> dict:
         """Solver figures for ``Estimate.info``."""

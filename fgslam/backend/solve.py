@@ -17,7 +17,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from tqdm import tqdm
 
-from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State
+from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import Isam2Config, Isam2Tracker
 from fgslam.backend.measurements import build_rounds
@@ -73,7 +73,7 @@ def solve_batch(ds: Dataset, config: dict[str, Any]) -> Estimate:
     t_graphs = info.pop("build_s")
     t_solve = time.perf_counter() - t2 - t_graphs
     t3 = time.perf_counter()
-    marg = _marginals(problem, graph, result, K, ordering)
+    marg = marginals(problem, graph, result, K, ordering)
     info.update({"backend": "batch", "init_s": t_init, "build_s": t_build + t_graphs, "solve_s": t_solve,
                  "marginals_s": time.perf_counter() - t3, "window_rounds": n})
     return estimate_from_state(problem, final, marg, info)
@@ -180,7 +180,7 @@ def round_ordering(problem: Problem, values: gtsam.Values) -> gtsam.Ordering:
     return ordering
 
 
-def _marginals(problem: Problem, graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, K: int,
+def marginals(problem: Problem, graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, K: int,
                ordering: gtsam.Ordering) -> dict:
     """Marginal sigmas of the speakers (and with ``pose_covariance`` of the poses) at ``result``."""
     def eliminate(g: gtsam.NonlinearFactorGraph):
@@ -191,7 +191,7 @@ def _marginals(problem: Problem, graph: gtsam.NonlinearFactorGraph, result: gtsa
 
     out: dict = {}
     try:
-        marginals = eliminate(graph)
+        bayes = eliminate(graph)
     except RuntimeError as exc:
         # some variable is not fixed by the data: its marginal under weak priors shows which
         log.warning("indeterminate at the solution (%s); marginals under weak priors",
@@ -199,15 +199,14 @@ def _marginals(problem: Problem, graph: gtsam.NonlinearFactorGraph, result: gtsa
         g = gtsam.NonlinearFactorGraph(graph)
         g.push_back(problem.weak_priors(problem.state(result, K), K, 10.0))
         try:
-            marginals = eliminate(g)
+            bayes = eliminate(g)
         except RuntimeError:
             return out
     for j in np.nonzero(problem.active)[0]:
-        out[int(j)] = np.sqrt(np.diag(marginals.marginalCovariance(L(int(j)))))
+        out[int(j)] = np.sqrt(np.diag(bayes.marginalCovariance(L(int(j)))))
     if problem.cfg.pose_covariance:
-        out["poses"] = [np.sqrt(np.diag(marginals.marginalCovariance(X(i))))[-problem.d:].tolist()
-                        if problem.d == 3 else np.sqrt(np.diag(marginals.marginalCovariance(X(i))))[:2].tolist()
-                        for i in range(K)]
+        at = result.atPose3 if problem.d == 3 else result.atPose2
+        out["poses"] = [position_sigma_m(at(X(i)), bayes.marginalCovariance(X(i))) for i in range(K)]
     return out
 
 

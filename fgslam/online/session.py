@@ -13,7 +13,7 @@ but fed one round at a time, with only the odometry recorded so far:
 4. after that, every round goes to the :class:`~fgslam.backend.isam2.Isam2Tracker`
    of ``solve_isam2``: predicted from the latest estimate, added with one
    update; an update that fails re-bootstraps from a batch solve of everything
-   so far. By default iSAM2 runs as a fixed-lag smoother (``[online] lag_s``):
+   so far. By default iSAM2 runs as a fixed-lag smoother (``[isam2] lag_s``):
    rounds older than the lag are marginalised and keep their last estimate, so
    an update costs the same at any length of recording;
 5. at the end, the batch solve of :func:`~fgslam.backend.solve.solve_batch`
@@ -27,7 +27,6 @@ speakers, reference speaker) are taken once, on the bootstrap window.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from collections.abc import Sequence
@@ -40,7 +39,7 @@ from fgslam.backend.graph import GraphConfig, Problem
 from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import Isam2Config, Isam2Tracker
 from fgslam.backend.measurements import Rounds, build_rounds
-from fgslam.backend.solve import batch_refine, estimate_from_state, round_ordering
+from fgslam.backend.solve import batch_refine, estimate_from_state, marginals, round_ordering
 from fgslam.errors import ConfigError, SolverError
 from fgslam.estimate import Estimate
 from fgslam.online.source import OdometryStream
@@ -63,13 +62,6 @@ class OnlineConfig:
     status_interval_s: float = 0.25
     #: the status line's speaker sigmas (iSAM2 marginals) are refreshed at most this often, s
     sigma_interval_s: float = 2.0
-    #: iSAM2 back-substitution stops where a variable's update is below this (GTSAM's wildfire threshold);
-    #: every pose sees the speakers, so a small one makes each update revisit the whole trajectory
-    wildfire_threshold: float = 0.001
-    #: the online mode's ``[isam2] lag_s``: > 0, iSAM2 as a fixed-lag smoother -- rounds older than this
-    #: many seconds are marginalised into the speakers' prior (their last estimate is kept), so an update
-    #: costs the same at any length of recording; 0: full iSAM2 (every pose stays)
-    lag_s: float = 30.0
     #: after the stream, refine the last iSAM2 estimate with batch Levenberg-Marquardt over the whole graph
     #: (from a start that is already close, so a few iterations): the written results are then those of
     #: the batch solver; iSAM2 alone ends some millimetres away (relinearisation thresholds, robust weights)
@@ -78,11 +70,9 @@ class OnlineConfig:
     def __post_init__(self) -> None:
         if self.block_size < 64:
             raise ConfigError(f"[online] block_size = {self.block_size}, expected at least 64 samples")
-        for name in ("status_interval_s", "sigma_interval_s", "wildfire_threshold"):
+        for name in ("status_interval_s", "sigma_interval_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[online] {name} = {getattr(self, name)!r}, expected a positive number")
-        if self.lag_s < 0:
-            raise ConfigError(f"[online] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
 
 
 class PoseUpdate(NamedTuple):
@@ -137,9 +127,8 @@ class OnlineSession:
         self.gcfg: GraphConfig = sections.get("graph") or GraphConfig()
         self.icfg: InitConfig = sections.get("init") or InitConfig()
         ocfg: OnlineConfig = sections.get("online") or OnlineConfig()
-        # the [online] lag and wildfire threshold take the place of [isam2]'s
-        self.acfg: Isam2Config = dataclasses.replace(sections.get("isam2") or Isam2Config(), lag_s=ocfg.lag_s,
-                                                     wildfire_threshold=ocfg.wildfire_threshold)
+        # the solver is [isam2]'s (fixed lag by default: bounded update cost on a stream of any length)
+        self.acfg: Isam2Config = sections.get("isam2") or Isam2Config()
         self.ds = replace(ds, arrivals=None, odometry=None)
         self.odometry = odometry if self.gcfg.use_odometry else None
         self.pending: Rounds | None = None  # rounds collected before the bootstrap
@@ -150,7 +139,7 @@ class OnlineSession:
         self.dropped_rounds = 0
         self.bootstrap_s = 0.0
         self.bootstrap_round: int | None = None
-        self.lag_s = ocfg.lag_s
+        self.lag_s = self.acfg.lag_s
         self.final_polish = ocfg.final_polish
 
     # ------------------------------------------------------------------ state
@@ -297,10 +286,13 @@ class OnlineSession:
         polish: dict = {}
         final = isam2
         if self.final_polish:
-            # the batch solve of solve_batch (noise refit included), started from iSAM2's estimate
+            # the batch solve of solve_batch (noise refit included), started from iSAM2's estimate; its
+            # marginals too, so that everything written is the batch solver's
             t0 = time.perf_counter()
             start = problem.values(isam2, 0, K, True)
-            _, _, final, lm = batch_refine(problem, tracker.frame, start, self.gcfg, round_ordering(problem, start))
+            ordering = round_ordering(problem, start)
+            graph, values, final, lm = batch_refine(problem, tracker.frame, start, self.gcfg, ordering)
+            marg = marginals(problem, graph, values, K, ordering)
             moved = np.linalg.norm(final.position_m - isam2.position_m, axis=1)
             polish = {"s": time.perf_counter() - t0, "iterations": lm.get("iterations"),
                       "moved_max_m": float(moved.max()), "moved_median_m": float(np.median(moved)),
@@ -310,6 +302,8 @@ class OnlineSession:
                 "bootstrap_s": self.bootstrap_s, "dropped_rounds": self.dropped_rounds,
                 "error_final": lm["error_final"] if polish else tracker.graph_all.error(result),
                 "final_polish": polish}
-        if self.gcfg.pose_covariance and self.lag_s <= 0:
-            info["pose_sigma_m"] = tracker.pose_sigmas()
-        return estimate_from_state(problem, final, tracker.speaker_sigmas(), info)
+        if not polish:
+            marg = tracker.speaker_sigmas()
+            if self.gcfg.pose_covariance and self.lag_s <= 0:
+                info["pose_sigma_m"] = tracker.pose_sigmas()
+        return estimate_from_state(problem, final, marg, info)
