@@ -18,7 +18,7 @@ the update median / p95 / max, the median update time of the first and the
 last 1000 updates (the per-update cost must not grow), and the largest
 iSAM2-vs-batch distance over every pose and speaker.
 
-Simulated datasets and their arrivals are cached in /tmp/fgslam-bench-cache.
+Simulated datasets and their arrivals are cached in /tmp/fgslam-bench-cache/bank-<digest of the chirp bank>.
 
     python experiments/bench/backend.py            # all cases + scaling 1k/5k/10k
     python experiments/bench/backend.py --quick    # two cases + scaling 1k
@@ -43,9 +43,11 @@ from fgslam.backend.graph import GraphConfig  # noqa: E402
 from fgslam.backend.solve import Isam2Config, solve_batch, solve_isam2  # noqa: E402
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset  # noqa: E402
 from fgslam.tools.dataset import ARRIVALS, load_dataset, save_arrivals  # noqa: E402
+from fgslam.sim import bank_digest  # noqa: E402
 from fgslam.tools.results import compute_metrics  # noqa: E402
 
-CACHE = Path("/tmp/fgslam-bench-cache")
+#: one folder per chirp-bank design, so a changed design is simulated anew
+CACHE = Path("/tmp/fgslam-bench-cache") / f"bank-{bank_digest()}"
 TARGETS = ("targets: 2D speaker median <= 2 cm, max <= 5 cm, trajectory RMSE <= 3 cm; 3D hall speaker median "
            "<= 5 cm, max <= 10 cm, RMSE <= 5 cm; iSAM2 within 1 cm of batch; batch 10k x 4 <= 5 s; "
            "iSAM2 update median <= 2 ms, p95 <= 10 ms at 10k, flat from 1k to 10k")
