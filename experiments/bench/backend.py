@@ -42,8 +42,8 @@ import numpy as np  # noqa: E402
 from fgslam.backend.graph import GraphConfig  # noqa: E402
 from fgslam.backend.solve import Isam2Config, solve_batch, solve_isam2  # noqa: E402
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset  # noqa: E402
-from fgslam.tools.dataset import ARRIVALS, load_dataset, save_arrivals  # noqa: E402
 from fgslam.sim import bank_digest  # noqa: E402
+from fgslam.tools.dataset import ARRIVALS, load_dataset, save_arrivals  # noqa: E402
 from fgslam.tools.results import compute_metrics  # noqa: E402
 
 #: one folder per chirp-bank design, so a changed design is simulated anew
