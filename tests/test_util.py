@@ -9,8 +9,9 @@ Tolerances (physical units):
   unknown on 0425-traj2, RMSE <= 0.40 m (measured 0.29 m) and every mapped anchor within 2.5 m
   horizontally-and-vertically (measured up to 1.9 m: the flights are nearly level, so anchor
   heights are weakly observable; the 0.3 m target is not met).
-  With the downward laser range (``height_file = "tof.csv"``, its offset estimated): RMSE <= 0.20 m
-  on every flight (measured 0.117-0.188 m).
+  With the downward laser range (the default ``height_file = "auto"`` takes the importer's
+  ``tof.csv``; its offset estimated): RMSE <= 0.20 m on every flight (measured 0.117-0.188 m).
+  The other real-flight tests use the range differences only (``height_file = ""``).
   These are regression bounds; the targets are measured by experiments/bench/util.py.
 """
 
@@ -182,7 +183,7 @@ def _real(flight: str, tmp_path: Path, unknown=()):
 @pytest.mark.parametrize("flight", FLIGHTS)
 def test_real_flight_batch(flight, tmp_path):
     ds = load_dataset(_real(flight, tmp_path).root)
-    est = solve_pairwise(ds, PairwiseConfig())
+    est = solve_pairwise(ds, PairwiseConfig(height_file=""))  # range differences only
     mask = scoring_mask(ds, est.t_s)  # read back from dataset.toml's [scoring] table
     truth_z = np.interp(est.t_s, ds.truth.trajectory.t_s, ds.truth.trajectory.position_m[:, 2])
     assert np.all(truth_z[mask] > 0.3) and np.all(truth_z[~mask] <= 0.3)
@@ -195,7 +196,7 @@ def test_real_flight_batch(flight, tmp_path):
 @pytest.mark.parametrize("flight", FLIGHTS)
 def test_real_flight_with_tof_heights(flight, tmp_path):
     ds = load_dataset(_real(flight, tmp_path).root)
-    est = solve_pairwise(ds, PairwiseConfig(height_file=TOF_FILE))
+    est = solve_pairwise(ds, PairwiseConfig())  # the default ("auto") takes the importer's tof.csv
     metrics = compute_metrics(ds, est, scoring_mask(ds, est.t_s))
     assert metrics["trajectory"]["rmse_m"] <= REAL_TOF_RMSE_TOL_M
     assert est.info["n_heights"] > 500 and 0.0 < est.info["height_offset_m"] < 0.4
@@ -204,7 +205,7 @@ def test_real_flight_with_tof_heights(flight, tmp_path):
 @pytest.mark.slow
 def test_real_flight_isam2(tmp_path):
     ds = load_dataset(_real("0425-traj2", tmp_path).root)
-    est = solve_pairwise(ds, PairwiseConfig(), solver="isam2")
+    est = solve_pairwise(ds, PairwiseConfig(height_file=""), solver="isam2")
     metrics = compute_metrics(ds, est, scoring_mask(ds, est.t_s))
     assert metrics["trajectory"]["rmse_m"] <= REAL_ISAM2_RMSE_TOL_M
     assert len(est.info["online_position_m"]) == len(est.info["online_t_s"]) == est.info["n_knots"]
@@ -214,7 +215,7 @@ def test_real_flight_isam2(tmp_path):
 def test_real_flight_mapping(tmp_path):
     unknown = (4, 5, 6, 7)
     ds = load_dataset(_real("0425-traj2", tmp_path, unknown).root)
-    est = solve_pairwise(ds, PairwiseConfig())
+    est = solve_pairwise(ds, PairwiseConfig(height_file=""))
     metrics = compute_metrics(ds, est, scoring_mask(ds, est.t_s))
     assert metrics["trajectory"]["rmse_m"] <= REAL_MAP_RMSE_TOL_M
     for i in unknown:

@@ -2,7 +2,8 @@
 
 Per flight: batch, iSAM2, and mapping with anchors A4..A7 unknown (batch), each
 from the range differences alone and again with the downward laser range
-(``+tof``: ``height_file = "tof.csv"``, its offset estimated). Scored on the
+(``+tof``: ``height_file = "tof.csv"``, its offset estimated; the default "auto" does
+the same on an imported flight, the plain cases set ``height_file = ""``). Scored on the
 flight part (true tag height > 0.3 m); the solver sees only the anchors and the
 measurements. Prints RMSE, median, 95th percentile, anchor error and solve time.
 
@@ -144,8 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"UTIL flights not found at {args.data}", file=sys.stderr)
         return 2
     flights = FLIGHTS[1:2] if args.quick else FLIGHTS
-    tof = {"height_file": TOF_FILE}
-    cases = [("batch", "batch", (), {}), ("isam2", "isam2", (), {}), ("map4", "batch", UNKNOWN, {}),
+    tof, tdoa_only = {"height_file": TOF_FILE}, {"height_file": ""}
+    cases = [("batch", "batch", (), tdoa_only), ("isam2", "isam2", (), tdoa_only), ("map4", "batch", UNKNOWN, tdoa_only),
              ("batch+tof", "batch", (), tof), ("isam2+tof", "isam2", (), tof), ("map4+tof", "batch", UNKNOWN, tof)]
     if args.quick:
         cases = [cases[0], cases[3]]

@@ -74,7 +74,9 @@ class PairwiseConfig:
     isam2_relinearize_threshold: float = 0.01
     isam2_bootstrap_s: float = 3.0         # batch-solve this first span, then update iSAM2 knot by knot
     marginals: bool = True                 # marginal sigma of estimated speakers
-    height_file: str = ""                  # optional downward range file in the dataset (t_s, range_m); "": none
+    #: downward range file in the dataset folder (t_s, range_m; e.g. a laser altimeter); "auto": the one the
+    #: dataset names in ``[source] tof_file`` (the UTIL importer's tof.csv), if any, in 3D; "": none
+    height_file: str = "auto"
     height_sigma_m: float = 0.03           # sigma of one downward range sample, m
     height_offset_m: float = 0.0           # prior on c in z = range + c (floor + receiver above the sensor), m
     height_offset_sigma_m: float = 10.0    # its sigma (large: c estimated from the range differences), m
@@ -196,25 +198,37 @@ def _problem(ds: Dataset, cfg: PairwiseConfig) -> _Problem:
                     pair_id=pair_id.astype(np.int64), bias=bias.astype(np.int64), bias_sign=sign, bias_names=names,
                     anchors_m=anchors, estimated=estimated, known=known, n_gated=int((~keep).sum()),
                     box=_box(anchors[known], cfg))
-    if cfg.height_file:
-        h_t, h_m = _read_heights(ds, cfg)
+    height_file = _height_file(ds, cfg)
+    if height_file:
+        h_t, h_m = _read_heights(ds, height_file)
         inside = (h_t >= knot_t[0]) & (h_t <= knot_t[-1])
         prob.height_t_s, prob.height_m = h_t[inside], h_m[inside]
         prob.height_interval = np.clip(np.floor((prob.height_t_s - t[0]) / dt).astype(np.int64), 0, n_knots - 2)
     return prob
 
 
-def _read_heights(ds: Dataset, cfg: PairwiseConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Times (h,) s and ranges (h,) m of the downward range file ``height_file`` in the dataset folder."""
+def _height_file(ds: Dataset, cfg: PairwiseConfig) -> str:
+    """The downward range file to use: ``height_file``, or with "auto" the dataset's ``[source] tof_file`` (3D)."""
+    if cfg.height_file != "auto":
+        return cfg.height_file
+    name = (ds.extra.get("source") or {}).get("tof_file", "")
+    if name and ds.dimension == 3 and ds.root is not None and (ds.root / str(name)).is_file():
+        log.info("heights from the dataset's downward range %s ([pairwise] height_file = \"auto\")", name)
+        return str(name)
+    return ""
+
+
+def _read_heights(ds: Dataset, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Times (h,) s and ranges (h,) m of the downward range file ``name`` in the dataset folder."""
     if ds.dimension != 3:
-        raise SolverError(f"[pairwise] height_file = '{cfg.height_file}' needs a 3D dataset, got {ds.dimension}D")
-    path = None if ds.root is None else ds.root / cfg.height_file
+        raise SolverError(f"[pairwise] height_file = '{name}' needs a 3D dataset, got {ds.dimension}D")
+    path = None if ds.root is None else ds.root / name
     if path is None or not path.is_file():
-        raise SolverError(f"[pairwise] height_file = '{cfg.height_file}': not found in the dataset folder "
+        raise SolverError(f"[pairwise] height_file = '{name}': not found in the dataset folder "
                           f"{ds.root}, expected a CSV with columns t_s, range_m")
-    table = read_table(path, cfg.height_file, {"t_s": FLOAT, "range_m": FLOAT}, ["t_s", "range_m"])
+    table = read_table(path, name, {"t_s": FLOAT, "range_m": FLOAT}, ["t_s", "range_m"])
     if len(table.columns["t_s"]) == 0:
-        raise SolverError(f"{cfg.height_file}: no rows, expected downward range samples t_s, range_m")
+        raise SolverError(f"{name}: no rows, expected downward range samples t_s, range_m")
     order = np.argsort(table.columns["t_s"], kind="stable")
     return table.columns["t_s"][order], table.columns["range_m"][order]
 
