@@ -204,6 +204,20 @@ def test_odometry_stream_hands_out_only_the_past(room):
     assert odo.until(0.0) is None  # a single sample is no odometry yet
 
 
+def test_recording_source_blocks_are_the_recording_cut_at_block_size(room):
+    # chunked decoding (several blocks per file read) hands out exactly the block-by-block reads:
+    # consecutive starts, every block full but the last, samples bit-identical to Audio.read
+    n = 700  # does not divide RecordingSource.CHUNK_SAMPLES: chunk ends are not block ends of the default size
+    blocks = list(RecordingSource(room.audio, n, None))
+    starts = np.array([b.start for b in blocks])
+    assert np.array_equal(starts, np.arange(len(blocks)) * n)
+    assert all(len(b.samples) == n for b in blocks[:-1]) and 1 <= len(blocks[-1].samples) <= n
+    assert starts[-1] + len(blocks[-1].samples) == room.audio.frames
+    for i in (0, 1, RecordingSource.CHUNK_SAMPLES // n, RecordingSource.CHUNK_SAMPLES // n + 1, len(blocks) - 1):
+        b = blocks[i]
+        assert np.array_equal(b.samples, room.audio.read(b.start, len(b.samples)))
+
+
 def test_live_source_without_sounddevice_is_a_one_line_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "sounddevice", None)  # import fails
     with pytest.raises(AudioError, match=r"^install sounddevice to use --input"):

@@ -104,9 +104,13 @@ class GrowingProblem(Problem):
         self.rounds = concat_rounds(self.rounds, more)
         # the new arrivals' SNR factors (those of the old ones are in their factors already)
         self.arrival_scale = np.concatenate([self.arrival_scale, self._snr_scale()[n_old:]])
-        self.mark = self.active[self.rounds.speaker]
-        self.m_idx = np.nonzero(self.mark)[0]
-        self.m_start = np.searchsorted(self.rounds.round_idx, np.arange(len(self.rounds) + 1))
+        # the new arrivals' marks and rounds' slices, appended: the old ones stay (``active`` is fixed), and
+        # recomputing them all (a search over every round) made each round cost more than the one before
+        mark = self.active[more.speaker]
+        self.mark = np.concatenate([self.mark, mark])
+        self.m_idx = np.concatenate([self.m_idx, n_old + np.nonzero(mark)[0]])
+        self.m_start = np.concatenate([self.m_start[:-1],
+                                       n_old + np.searchsorted(more.round_idx, np.arange(len(more) + 1))])
 
 
 class OnlineSession:

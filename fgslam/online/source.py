@@ -76,17 +76,29 @@ class AudioSource:
 
 
 class RecordingSource(AudioSource):
-    """A dataset's recording (:class:`~fgslam.tools.dataset.Audio`), block by block in bounded memory."""
+    """A dataset's recording (:class:`~fgslam.tools.dataset.Audio`), block by block in bounded memory.
+
+    The file is decoded in chunks of whole blocks (about ``CHUNK_SAMPLES``) and
+    the chunks are cut into blocks: the same blocks as reading block by block,
+    but libsndfile's per-read cost (two seeks) is paid once a chunk, not once a
+    block (that was 13% of ``--speed max`` with 512-sample blocks).
+    """
+
+    #: samples decoded per file read (rounded down to whole blocks, at least one)
+    CHUNK_SAMPLES = 16384
 
     def __init__(self, audio: Audio, block_size: int = 512, speed: float | None = None):
         super().__init__(audio.fs_hz, block_size, speed)
         self.audio = audio
 
     def _raw(self) -> Iterator[Block]:
+        n = self.block_size
         start = 0
-        for samples in self.audio.blocks(self.block_size):
-            yield Block(start, samples)
-            start += len(samples)
+        for chunk in self.audio.blocks(n * max(1, self.CHUNK_SAMPLES // n)):
+            for a in range(0, len(chunk), n):
+                samples = chunk[a:a + n]
+                yield Block(start, samples)
+                start += len(samples)
 
 
 class ArraySource(AudioSource):
