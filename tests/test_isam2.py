@@ -16,6 +16,11 @@ to be unique and close to the truth. Tolerances (physical units):
   residuals, as the batch does; arrival factors still in the solver replaced),
   with 1 cm timing noise and 30 % late picks: within ``REFIT_VS_BATCH_M`` = 5 mm of
   batch (without the refit 5.7 mm full, 11 mm with the 30 s lag);
+* the refit with estimated latencies (per-arrival offsets C tied to B + D by
+  1e-5 m links; 6 speakers, 1.7 cm timing noise, 20 % late picks): the
+  exchange succeeds without a re-bootstrap and ends within ``VS_BATCH_M`` of
+  batch (without re-adding the links, iSAM2 ordered B and D first and
+  Cholesky failed: "indeterminate ... near c...", two re-bootstraps);
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -26,10 +31,12 @@ from __future__ import annotations
 
 import dataclasses
 
+import gtsam
 import numpy as np
 import pytest
 
 from fgslam.backend import isam2
+from fgslam.backend.graph import GraphConfig
 from fgslam.backend.isam2 import Isam2Config
 from fgslam.backend.solve import solve_batch, solve_isam2
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset
@@ -150,3 +157,32 @@ def test_noise_refit_at_finish_ends_within_5mm_of_batch(lag_s):
     est = solve_isam2(ds, {"isam2": dataclasses.replace(QUIET, lag_s=lag_s, segment_rounds=50)})
     assert est.info["noise_refit_passes"] >= 1 and est.info["rebootstraps"] == 0
     assert _largest_difference(est, batch) < REFIT_VS_BATCH_M
+
+
+@pytest.fixture(scope="module")
+def latency_late_picks():
+    """Estimated latencies (0.3 ms) on 6 speakers, 50 us timing noise, 20 % late picks, 30 s."""
+    ds, _ = make_dataset(SyntheticConfig(seed=3, n_speakers=6, duration_s=30.0, arrival_sigma_s=50e-6, latency_ms=0.3))
+    a, rng = ds.arrivals, np.random.default_rng(3)
+    a.t_s = a.t_s + (rng.random(len(a.t_s)) < 0.2) * rng.exponential(0.03 / ds.speed_of_sound_mps, len(a.t_s))
+    return ds, {"graph": GraphConfig(estimate_latency=True), "isam2": dataclasses.replace(QUIET, lag_s=30.0)}
+
+
+def test_noise_refit_with_latency_links_needs_no_rebootstrap(latency_late_picks):
+    # the refit replaces the arrival factors on C(i*J+j); the links C = B + D go out and back in with them, so
+    # iSAM2 orders the keys freely instead of eliminating B and D first through the stiff links
+    ds, cfg = latency_late_picks
+    batch = solve_batch(ds, cfg)
+    est = solve_isam2(ds, cfg)
+    assert est.info["noise_refit_passes"] >= 1 and est.info["rebootstraps"] == 0
+    assert est.info["final_resolves"] == 0  # nothing marginalised: the exchange alone
+    assert _largest_difference(est, batch) < VS_BATCH_M
+
+
+def test_without_relinking_the_latency_refit_fails_and_rebootstraps(latency_late_picks, monkeypatch):
+    # the cause: exchanging only the arrival factors leaves B and D unobserved in the update, iSAM2 orders
+    # them first, and Cholesky through the 1e-5 m links fails ("indeterminate ... near c...")
+    ds, cfg = latency_late_picks
+    monkeypatch.setattr(isam2.Isam2Tracker, "_latency_links", lambda self: ([], gtsam.NonlinearFactorGraph()))
+    est = solve_isam2(ds, cfg)
+    assert est.info["rebootstraps"] >= 1

@@ -45,6 +45,8 @@ log = logging.getLogger(__name__)
 
 #: the shortest fixed lag, in emission periods (the clock and velocity factors span three rounds)
 MIN_LAG_PERIODS = 3
+#: fixed lag: at finish, a speaker further than this from its (fixed) linearisation point is re-solved in batch
+STALE_LINEARIZATION_M = 0.01
 TIE_SIGMA_M = 1e-5  #: sigma of the equality between a speaker's (or latency's) variables of consecutive segments
 
 
@@ -184,6 +186,7 @@ class Isam2Tracker:
         self.update_cpu_ms: list[float] = []  # its CPU time (this process), the cost on a shared machine
         self.predict_ms: list[float] = []
         self.rebootstraps = 0
+        self.final_resolves = 0  # fixed lag: batch re-solves at finish (:meth:`_relinearize_stale`)
         self.refit_passes = 0  # noise refits at finish that changed the model (:meth:`refit_noise`)
         self.frozen = 0  # rounds [0, frozen) read for the last time (marginalised, or about to be)
         #: speaker segments (full iSAM2 only): segment c > 0 holds L(c*J + j) and D(c*J + j) for L(j), D(j)
@@ -313,6 +316,9 @@ class Isam2Tracker:
         """Final iterations; the estimate of every round so far and of the speakers and latencies.
 
         First the noise model is refitted as the batch does (:meth:`refit_noise`).
+        Fixed lag, before and after it: when a speaker has moved more than
+        ``STALE_LINEARIZATION_M`` from the linearisation point the marginal
+        prior fixed it at, everything is re-solved in batch (``info["final_resolves"]``).
         Full iSAM2: up to ``final_iterations`` relinearisations of every factor
         with a full back-substitution, each kept only while it lowers the error
         of the whole graph (an undamped Gauss-Newton step on robust costs can
@@ -320,7 +326,12 @@ class Isam2Tracker:
         marginalised rounds keep their last estimate.
         """
         n = self.n_rounds
+        # fixed lag: speakers that moved on after rounds left the window are solved again in batch, so that
+        # the noise refit starts from the optimum, and again after it, so that the smoother ends linearised
+        # near the optimum
+        self._relinearize_stale(n)
         self.refit_passes += self.refit_noise()
+        self._relinearize_stale(n)
         if self.lag_s > 0:
             for _ in range(self.acfg.final_iterations):
                 try:
@@ -358,8 +369,13 @@ class Isam2Tracker:
         odometry the motion within each round from the track; then the arrival
         factors of the rounds still in the solver are replaced by ones with that
         model (one update) and iterated (``final_iterations``). Up to
-        ``1 + LATE_PASSES`` passes, as the batch. Marginalised rounds keep the
-        model they were solved with. Run by :meth:`finish`; the rounds added
+        ``1 + LATE_PASSES`` passes, as the batch. The latency links of the
+        rounds in the solver are removed and added again unchanged in the same
+        update, so that iSAM2 may order every key freely (see below). With a
+        fixed lag and rounds already marginalised (the smoother holds them only
+        as a linear prior with the old model), each pass is a batch re-solve of
+        ``graph_all`` with the new model instead (:meth:`_resolve_all`, counted
+        in ``info["final_resolves"]``). Run by :meth:`finish`; the rounds added
         after it use the new model too.
         """
         problem, n = self.problem, self.n_rounds
@@ -372,27 +388,40 @@ class Isam2Tracker:
                 break
             passes += 1
             est = self.isam.calculateEstimate()
-            live = [i for i in sorted(self._arrival_idx) if i < n and est.exists(X(i))]
+            rounds = [i for i in sorted(self._arrival_idx) if i < n]
+            live = [i for i in rounds if est.exists(X(i))]
             if not live:
                 break
-            problem.velocity_offsets(st, live[0], n)
+            problem.velocity_offsets(st, rounds[0], n)
             g, remove, where = gtsam.NonlinearFactorGraph(), [], []
-            for i in live:
+            for i in rounds:
                 solver_idx, pos = self._arrival_idx[i]
                 new = self._arrival_factors(i)
                 for k in range(new.size()):
                     old_keys = list(self.graph_all.at(pos[k]).keys())  # the segment's speaker keys
                     f = new.at(k)
-                    g.push_back(f if list(f.keys()) == old_keys else f.rekey(old_keys))
-                remove += solver_idx
-                where.append((i, len(pos)))
-            a = 0
-            for i, cnt in where:
-                pos = self._arrival_idx[i][1]
-                for k in range(cnt):
-                    self.graph_all.replace(pos[k], g.at(a + k))
-                a += cnt
+                    f = f if list(f.keys()) == old_keys else f.rekey(old_keys)
+                    # marginalised rounds: the new model only in graph_all, for a batch re-solve
+                    self.graph_all.replace(pos[k], f)
+                    if est.exists(X(i)):
+                        g.push_back(f)
+                if est.exists(X(i)):
+                    remove += solver_idx
+                    where.append((i, len(pos)))
             cur = self.current(self.st, n)
+            if not est.exists(X(0)):
+                # fixed lag, rounds gone: the smoother holds them only as a linear prior with the old model, so
+                # solve everything again in batch, as the batch solver does after each refit
+                log.info("iSAM2: noise model refitted with rounds marginalised; re-solving in batch")
+                self.final_resolves += 1
+                self._resolve_all(cur, n)
+                continue
+            # the latency links go out and back in unchanged: with only the arrivals new, iSAM2 orders their
+            # keys (X, L, C) last and eliminates B and D first, through the 1e-5 m links, and Cholesky fails
+            # ("indeterminate ... near c..."); with every key observed the ordering is free (COLAMD)
+            link_idx, links = self._latency_links()
+            g.push_back(links)
+            remove += link_idx
             try:
                 if self.lag_s <= 0:
                     idx = list(self.isam.update(g, gtsam.Values(), remove).getNewFactorsIndices())
@@ -401,14 +430,9 @@ class Isam2Tracker:
                     idx = list(self.isam.getISAM2Result().getNewFactorsIndices())
             except RuntimeError as exc:
                 # the exchange left iSAM2 indeterminate: a batch solve of everything with the new model
-                self.rebootstraps += 1
                 log.warning("iSAM2 noise refit failed (%s); re-bootstrapping with a batch solve", _one_line(exc, 100))
-                cur, _ = levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
-                                             lambda: problem.weak_priors(st, n, 10.0), "iSAM2 re-bootstrap")
-                self.st = self._merge(self.st, cur, n)
-                self.frozen = 0
-                self._start(self.graph_all, cur, lambda: problem.weak_priors(self.st, n, 10.0))
-                self._arrival_idx = {r: (list(q), list(q)) for r, (_, q) in self._arrival_idx.items()}
+                self.rebootstraps += 1
+                self._resolve_all(cur, n)
             else:
                 a = 0
                 for i, cnt in where:
@@ -420,6 +444,67 @@ class Isam2Tracker:
                 self.isam.update()
             log.info("iSAM2: noise model refitted, arrival factors of %d rounds replaced", len(live))
         return passes
+
+    def _latency_links(self) -> tuple[list[int], gtsam.NonlinearFactorGraph]:
+        """The latency links ``C(i*J+j) - B(i) - D(j) = 0`` in the solver: their indices there, and the factors."""
+        J = self.problem.J
+        factors = self.isam.getFactorsUnsafe() if self.lag_s <= 0 else self.isam.getFactors()
+        idx, out = [], gtsam.NonlinearFactorGraph()
+        for k in range(factors.size()):
+            f = factors.at(k)
+            if f is None or f.size() != 3:  # removed slots are empty
+                continue
+            c, b, d = (gtsam.Symbol(key) for key in f.keys())
+            link = (chr(c.chr()), chr(b.chr()), chr(d.chr())) == ("c", "b", "d")
+            if link and c.index() == b.index() * J + d.index() % J:
+                idx.append(k)
+                out.push_back(f)
+        return idx, out
+
+    def _resolve_all(self, cur: gtsam.Values, n: int) -> None:
+        """A batch solve of every factor so far from ``cur``, and a new solver at its optimum."""
+        problem = self.problem
+        st = problem.state(cur, n, self.st)
+        cur, _ = levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
+                                     lambda: problem.weak_priors(st, n, 10.0), "iSAM2 re-bootstrap")
+        self.st = self._merge(self.st, cur, n)
+        frozen, self.frozen = self.frozen, 0
+        self._start(self.graph_all, cur, lambda: problem.weak_priors(self.st, n, 10.0))
+        self.frozen = max(self.frozen, frozen)  # rounds read ahead of their marginalisation stay read
+        # a fresh solver numbers the factors as graph_all does
+        self._arrival_idx = {r: (list(q), list(q)) for r, (_, q) in self._arrival_idx.items()}
+        if self._arrivals_prev is not None and self._arrivals_prev[0] in self._arrival_idx:
+            self._arrivals_prev = (self._arrivals_prev[0], *self._arrival_idx[self._arrivals_prev[0]])
+
+    def _relinearize_stale(self, n: int) -> None:
+        """Fixed lag: a batch re-solve (:meth:`_resolve_all`) when a speaker is far from its linearisation point."""
+        stale = self.stale_linearization_m()
+        if stale > STALE_LINEARIZATION_M:
+            log.info("iSAM2: a speaker is %.1f cm from its fixed linearisation point; re-solving in batch",
+                     100 * stale)
+            self.final_resolves += 1
+            self._resolve_all(self.current(self.st, n), n)
+
+    def stale_linearization_m(self) -> float:
+        """Fixed lag: the largest distance of a speaker's estimate from its fixed linearisation point, m.
+
+        0 with full iSAM2 and before any round left the window.
+
+        The marginal prior of the rounds that left the window is linear: iSAM2
+        never relinearises its variables (the speakers, latencies and first kept
+        round) again, so a speaker that moves on afterwards is solved on a linear
+        model of its ranges around the old point.
+        """
+        if self.lag_s <= 0:
+            return 0.0
+        lin = self.isam.getLinearizationPoint()
+        if lin.exists(X(0)):  # nothing marginalised yet: iSAM2 relinearises every variable as usual
+            return 0.0
+        est = self.isam.calculateEstimate()
+        get = (lambda v, k: v.atPoint2(k)) if self.problem.d == 2 else (lambda v, k: v.atPoint3(k))
+        return max((float(np.linalg.norm(np.asarray(get(est, key)) - np.asarray(get(lin, key))))
+                    for key, _ in self._globals() if chr(gtsam.Symbol(key).chr()) == "l" and lin.exists(key)),
+                   default=0.0)
 
     # ------------------------------------------------------------------ speaker segments
     def _globals(self) -> list[tuple[int, int]]:
@@ -588,7 +673,7 @@ class Isam2Tracker:
         return {"lag_s": self.lag_s, "marginalised_rounds": self.frozen if self.lag_s > 0 else 0,
                 "speaker_segments": self.segment + 1,
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
-                "noise_refit_passes": self.refit_passes,
+                "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
                 **update_stats(self.update_ms),
                 "update_cpu_ms": update_stats(self.update_cpu_ms)["update_ms"],
                 "predict_ms_median": float(np.median(self.predict_ms)) if self.predict_ms else 0.0}
