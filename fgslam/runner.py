@@ -21,6 +21,7 @@ from typing import Any
 from fgslam.config import load_sections, read_toml, sections_to_toml
 from fgslam.errors import ConfigError, DatasetError
 from fgslam.estimate import Estimate
+from fgslam.tools.atomic import output_dir
 from fgslam.tools.dataset import ARRIVALS, Dataset, load_dataset, save_arrivals
 from fgslam.tools.results import scoring_mask, write_results
 
@@ -94,29 +95,29 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     sections = load_run_config(config)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    runtime: dict[str, float] = {}
-    t_start = time.perf_counter()
+    with output_dir(out_dir):  # a failed run leaves no folder of its own behind
+        runtime: dict[str, float] = {}
+        t_start = time.perf_counter()
 
-    # 2. frontend, when only audio is there
-    detected = ds.arrivals is None and ds.audio is not None
-    if detected:
-        from frontend.pipeline import detect
+        # 2. frontend, when only audio is there
+        detected = ds.arrivals is None and ds.audio is not None
+        if detected:
+            from frontend.pipeline import detect
 
+            t0 = time.perf_counter()
+            ds.arrivals = detect(ds, sections["frontend"], progress=progress)
+            runtime["frontend"] = time.perf_counter() - t0
+            log.info("frontend: %d arrivals in %.2f s", len(ds.arrivals), runtime["frontend"])
+
+        # 3. backend
         t0 = time.perf_counter()
-        ds.arrivals = detect(ds, sections["frontend"], progress=progress)
-        runtime["frontend"] = time.perf_counter() - t0
-        log.info("frontend: %d arrivals in %.2f s", len(ds.arrivals), runtime["frontend"])
+        est = BACKENDS[backend](ds, sections, out_dir, progress)
+        runtime["backend"] = time.perf_counter() - t0
+        runtime["total"] = time.perf_counter() - t_start
 
-    # 3. backend
-    t0 = time.perf_counter()
-    est = BACKENDS[backend](ds, sections, out_dir, progress)
-    runtime["backend"] = time.perf_counter() - t0
-    runtime["total"] = time.perf_counter() - t_start
-
-    # 4. results
-    if detected:  # written with the results, so a failed run leaves no partial folder behind
-        save_arrivals(ds.arrivals, ds.speaker_ids, out_dir / ARRIVALS)
-    effective = {"run": {"backend": backend, "dataset": str(ds.root or ds.name)}, **sections}
-    return write_results(out_dir, ds, est, sections_to_toml(effective), runtime,
-                         metrics_mask=scoring_mask(ds, est.t_s))
+        # 4. results
+        if detected:  # written with the results, so a failed run leaves no partial folder behind
+            save_arrivals(ds.arrivals, ds.speaker_ids, out_dir / ARRIVALS)
+        effective = {"run": {"backend": backend, "dataset": str(ds.root or ds.name)}, **sections}
+        return write_results(out_dir, ds, est, sections_to_toml(effective), runtime,
+                             metrics_mask=scoring_mask(ds, est.t_s))

@@ -74,3 +74,18 @@ def test_bundled_datasets_validate(name):
     if not (DATA / name).is_dir():
         pytest.fail(f"bundled dataset data/{name} is missing")
     assert main(["-q", "validate", str(DATA / name)]) == 0
+
+
+def test_failed_run_leaves_no_output_folder(tmp_path, capsys):
+    # the configuration is refused only once the backend sees the dataset's period (after the frontend)
+    out = tmp_path / "new" / "run"
+    assert main(["-q", "run", str(DATA / "room2d"), "--backend", "isam2", "--out", str(out),
+                 "--set", "isam2.lag_s=0.1"]) == 2
+    assert "[isam2] lag_s = 0.1" in capsys.readouterr().err
+    assert not out.exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "note.txt").write_text("mine")
+    assert main(["-q", "run", str(DATA / "room2d"), "--backend", "isam2", "--out", str(kept),
+                 "--set", "isam2.lag_s=0.1"]) == 2
+    assert [p.name for p in kept.iterdir()] == ["note.txt"]  # a folder that existed is left as it was

@@ -35,6 +35,7 @@ from fgslam.estimate import Estimate
 from fgslam.online.session import OnlineSession, PoseUpdate
 from fgslam.online.source import AudioSource, Block, OdometryStream, RecordingSource
 from fgslam.runner import load_run_config
+from fgslam.tools.atomic import output_dir
 from fgslam.tools.dataset import ARRIVALS, Dataset, save_arrivals
 from fgslam.tools.results import scoring_mask, write_results
 from frontend.pipeline import check_recording
@@ -243,41 +244,41 @@ def run_online(ds: Dataset, out_dir: str | Path, config: dict | str | Path | Non
     """
     sections = load_run_config(config)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if source is None:
-        if ds.audio is None:
-            raise DatasetError(f"{ds.name}: no [audio] recording to play; give a live source (--input)")
-        source = RecordingSource(ds.audio, sections["online"].block_size, speed)
-    odometry = OdometryStream(ds.odometry) if use_odometry and ds.odometry is not None and len(ds.odometry) >= 2 \
-        else None
-    session = OnlineSession(ds, sections, odometry)
-    t0 = time.perf_counter()
-    det, stats = stream_rounds(ds, source, source.fs_hz, session, sections, list(listeners))
-    t_stream = time.perf_counter() - t0
-    if ds.audio is not None and not stats.interrupted and stats.gaps == 0:
-        check_recording(det, ds.audio.file, ds.audio.channel, ds.audio.channels)
-    # the final estimate (final iSAM2 iterations, marginals)
-    t1 = time.perf_counter()
-    error = None
-    try:
-        est = session.estimate()
-    except FgslamError as exc:
-        if not stats.interrupted:
-            raise  # an unsolvable stream is an error, as in fgslam run; only Ctrl-C writes what there is
-        error = str(exc)
-        log.warning("no estimate: %s", error)
-        est = Estimate(t_s=np.zeros(0), position_m=np.zeros((0, ds.dimension)), yaw_rad=np.zeros(0))
-    runtime = {"stream": t_stream, "final": time.perf_counter() - t1, "total": time.perf_counter() - t0}
-    est.info["online"] = stats.summary()
-    if error:
-        est.info["error"] = error
-    if session.found:
-        save_arrivals(session.arrivals(), ds.speaker_ids, out_dir / ARRIVALS)
-    effective = {"run": {"backend": "online", "dataset": str(ds.root or ds.name),
-                         "speed": "max" if speed is None else float(speed), "odometry": odometry is not None},
-                 **sections}
-    mask = scoring_mask(ds, est.t_s) if len(est.t_s) else None
-    return write_results(out_dir, ds, est, sections_to_toml(effective), runtime, metrics_mask=mask)
+    with output_dir(out_dir):  # a failed run leaves no folder of its own behind
+        if source is None:
+            if ds.audio is None:
+                raise DatasetError(f"{ds.name}: no [audio] recording to play; give a live source (--input)")
+            source = RecordingSource(ds.audio, sections["online"].block_size, speed)
+        odometry = OdometryStream(ds.odometry) if use_odometry and ds.odometry is not None and len(ds.odometry) >= 2 \
+            else None
+        session = OnlineSession(ds, sections, odometry)
+        t0 = time.perf_counter()
+        det, stats = stream_rounds(ds, source, source.fs_hz, session, sections, list(listeners))
+        t_stream = time.perf_counter() - t0
+        if ds.audio is not None and not stats.interrupted and stats.gaps == 0:
+            check_recording(det, ds.audio.file, ds.audio.channel, ds.audio.channels)
+        # the final estimate (final iSAM2 iterations, marginals)
+        t1 = time.perf_counter()
+        error = None
+        try:
+            est = session.estimate()
+        except FgslamError as exc:
+            if not stats.interrupted:
+                raise  # an unsolvable stream is an error, as in fgslam run; only Ctrl-C writes what there is
+            error = str(exc)
+            log.warning("no estimate: %s", error)
+            est = Estimate(t_s=np.zeros(0), position_m=np.zeros((0, ds.dimension)), yaw_rad=np.zeros(0))
+        runtime = {"stream": t_stream, "final": time.perf_counter() - t1, "total": time.perf_counter() - t0}
+        est.info["online"] = stats.summary()
+        if error:
+            est.info["error"] = error
+        if session.found:
+            save_arrivals(session.arrivals(), ds.speaker_ids, out_dir / ARRIVALS)
+        effective = {"run": {"backend": "online", "dataset": str(ds.root or ds.name),
+                             "speed": "max" if speed is None else float(speed), "odometry": odometry is not None},
+                     **sections}
+        mask = scoring_mask(ds, est.t_s) if len(est.t_s) else None
+        return write_results(out_dir, ds, est, sections_to_toml(effective), runtime, metrics_mask=mask)
 
 
 class StatusLine:

@@ -58,6 +58,25 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+@contextlib.contextmanager
+def output_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """The results folder ``path`` for the body's writes, created when missing.
+
+    If the body fails and the folder was created here, it is removed again
+    (with what the body wrote into it), so a failed run leaves nothing behind;
+    a folder that existed before is left as it is.
+    """
+    out = Path(path)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        yield out
+    except BaseException:
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
