@@ -37,7 +37,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, D, L, S, X
 
 from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
-from fgslam.backend.init import InitConfig, propagate
+from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
 
@@ -146,6 +146,21 @@ def grow(st: State, n: int) -> State:
 
 def _one_line(exc: Exception, n: int) -> str:
     return " ".join(str(exc).split())[:n]
+
+
+def bootstrap_window(problem: Problem, icfg: InitConfig, acfg: Isam2Config) -> tuple[State, int]:
+    """The initial estimate and the number of rounds ``n`` the tracker's batch bootstrap solves.
+
+    The initialisation window (:func:`~fgslam.backend.init.initialize_window`),
+    propagated to ``[isam2] bootstrap_rounds`` when that is longer (capped at the
+    rounds there are).
+    """
+    st, n = initialize_window(problem, icfg)
+    if acfg.bootstrap_rounds > n:
+        m = min(len(problem.rounds), acfg.bootstrap_rounds)
+        st = propagate(problem, st, n, icfg, m)
+        n = m
+    return st, n
 
 
 class Isam2Tracker:

@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, propagate
-from fgslam.backend.isam2 import Isam2Config, Isam2Tracker
+from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window
 from fgslam.backend.measurements import build_rounds
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import SolverError
@@ -133,12 +133,8 @@ def solve_isam2(ds: Dataset, config: dict[str, Any]) -> Estimate:
     gcfg, icfg, acfg = _sections(config)
     t0 = time.perf_counter()
     problem = make_problem(ds, gcfg)
-    st, n = initialize_window(problem, icfg)
+    st, n = bootstrap_window(problem, icfg, acfg)
     K = len(problem.rounds)
-    if acfg.bootstrap_rounds > n:
-        m = min(K, acfg.bootstrap_rounds)
-        st = propagate(problem, st, n, icfg, m)
-        n = m
     t_init = time.perf_counter() - t0
     # bootstrap: the first rounds as one batch problem, then one iSAM2 update per round
     tracker = Isam2Tracker(problem, gcfg, icfg, acfg)

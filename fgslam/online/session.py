@@ -36,8 +36,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from fgslam.backend.graph import GraphConfig, Problem
-from fgslam.backend.init import InitConfig, initialize_window, propagate
-from fgslam.backend.isam2 import Isam2Config, Isam2Tracker
+from fgslam.backend.init import InitConfig
+from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window
 from fgslam.backend.measurements import Rounds, build_rounds
 from fgslam.backend.solve import batch_refine, estimate_from_state, marginals, round_ordering
 from fgslam.errors import ConfigError, SolverError
@@ -244,12 +244,8 @@ class OnlineSession:
         problem.check_solvable()
         gcfg, icfg, acfg = self.gcfg, self.icfg, self.acfg
         # the initial window of solve_isam2, on the rounds received so far
-        st, n = initialize_window(problem, icfg)
+        st, n = bootstrap_window(problem, icfg, acfg)
         K = len(problem.rounds)
-        if acfg.bootstrap_rounds > n:
-            m = min(K, acfg.bootstrap_rounds)
-            st = propagate(problem, st, n, icfg, m)
-            n = m
         # the batch bootstrap of solve_isam2, on the rounds received so far, then iSAM2
         self.problem, self.pending = problem, None
         self.tracker = Isam2Tracker(problem, gcfg, icfg, acfg)
