@@ -651,7 +651,9 @@ def _localize_block(problem: Problem, st: State, idx: np.ndarray, last: int) -> 
     else:
         b_pred = np.full(len(idx), st.bias_m[last])
         sig_b = np.full(len(idx), 1e3)
-    m = np.nonzero(problem.mark & (r.round_idx >= idx[0]) & (r.round_idx <= idx[-1]))[0]
+    # the used arrivals of rounds idx[0]..idx[-1]: a slice of the round-sorted arrivals, not a scan of all
+    lo, hi = problem.m_start[idx[0]], problem.m_start[idx[-1] + 1]
+    m = lo + np.nonzero(problem.mark[lo:hi])[0]
     mi = r.round_idx[m] - idx[0]
     rot = rotation(st.yaw_rad[r.round_idx[m]], d)
     off = np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
