@@ -32,8 +32,8 @@ the exact complex template, removing the bias a nearby reflection's main lobe
 or side lobes put on the first path; :meth:`MatchedFilterBank.cancel_cross_talk`
 removes the neighbouring speakers' fitted paths through the exact cross-templates.
 :meth:`MatchedFilterBank.fit_paths_many` and :meth:`MatchedFilterBank.cancel_cross_talk_many`
-do the same for all speakers of a round in one numpy pass: these problems are small
-(a few paths, ~100 lags), so numpy's per-call cost, not the arithmetic, dominates.
+do the same for all speakers of a round in one call: these problems are small
+(a few paths, ~100 lags), so their loops are compiled (:mod:`frontend.kernels`).
 """
 
 from __future__ import annotations
@@ -41,16 +41,14 @@ from __future__ import annotations
 import numpy as np
 import scipy.fft
 
+from frontend import kernels
+
 #: level below the chirp spectrum's maximum that bounds its band (in-band pre-filter), dB
 BAND_LEVEL_DB = -20.0
 
 #: points per decimated sample of the fine template grid (the bias table's step is 1 / 100 sample)
 _FINE = 100
 _NEAR = 3 * _FINE // 2  # the bias table needs the template within 1.5 samples of its peak
-_STEP1 = np.arange(-1, 2)  # a peak and its two neighbours
-_STEP3 = np.arange(-3, 4)  # the points around a path where its delay is re-estimated
-_ARANGE = np.arange(1 << 16)  # (a slice of it is cheaper than np.arange)
-_FAR = -(1 << 40)  # a lag whose template table position is below the table (reads the zero pad)
 
 
 class MatchedFilterBank:
@@ -110,19 +108,12 @@ class MatchedFilterBank:
             self._kc[j] = kc
             self.center_hz[j] = kc * self.fs_hz / nfft
             self.band_hz[j] = (lo * self.fs_hz / nfft, hi * self.fs_hz / nfft)
-        # pad entries point at a bin that is multiplied by 0, into a scratch column
-        pad = self._h == 0
-        self._src[pad] = 0
-        self._dst[pad] = n_spk * self.n_dec
         # noise-free envelope of each speaker's own chirp at the lags n / _FINE, |n| <= 1.5 _FINE (the bias table)
         fine = [self.template(j, np.arange(-_NEAR, _NEAR + 1) / _FINE) for j in range(n_spk)]
-        self._tables = [self._bias_table(f) for f in fine]
+        tables = [self._bias_table(f) for f in fine]
+        self._table_v = np.array([v for v, _ in tables])  # (n_speakers, 101): parabola vertex -> true offset
+        self._table_t = np.array([t for _, t in tables])
         self.peak = np.array([f[_NEAR] for f in fine])
-        # all speakers' bias tables end to end, speaker s's vertices shifted by s * _table_shift (> their span)
-        self._table_ends = np.array([[v[0], v[-1]] for v, _ in self._tables])
-        self._table_shift = float(2 * np.abs(self._table_ends).max() + 1)
-        self._table_all = (np.concatenate([v + s * self._table_shift for s, (v, _) in enumerate(self._tables)]),
-                           np.concatenate([t for _, t in self._tables]))
         self.n_chirp_dec = -(-self.n_chirp // d)
         self.sidelobe = self._sidelobe_envelope()
         self.cross_talk = self._cross_talk(chirps)
@@ -148,12 +139,8 @@ class MatchedFilterBank:
             ``z_j[m]`` at lags ``start + m * D``.
         """
         spec = scipy.fft.rfft(segment, self.nfft, workers=1)
-        zd = np.zeros(self.n_speakers * self.n_dec + 1, dtype=np.complex128)
-        zd[self._dst] = spec[self._src] * self._h
-        z = scipy.fft.ifft(zd[:-1].reshape(self.n_speakers, self.n_dec), axis=-1, workers=1)[:, :self.hop_dec]
-        if start:
-            z *= np.exp(-2j * np.pi * (self._kc * (start % self.nfft)) / self.nfft)[:, None]
-        return z
+        zd = kernels.band_to_baseband(spec, self._src, self._dst, self._h, self._kc, int(start), self.nfft, self.n_dec)
+        return scipy.fft.ifft(zd, axis=-1, overwrite_x=True, workers=1)[:, :self.hop_dec]
 
     def correlate(self, segment: np.ndarray) -> np.ndarray:
         """Envelope power ``|z_j[m]|^2`` of the first ``hop`` lags of one segment, (n_speakers, hop_dec)."""
@@ -195,23 +182,17 @@ class MatchedFilterBank:
         for (i, j), t in self._xtab.items():
             self._xstack[j, i] = t
         self._xdiff = np.diff(self._xstack, axis=2, append=0.0)
-        # flat copies for :meth:`_fit_rows`, each row as [0, table[:-1], 0]: positions -1 and n - 1 read 0
-        pad = lambda t: np.pad(t[:, :-1], ((0, 0), (1, 1))).ravel()  # noqa: E731
-        self._ctab_pad, self._dtab_pad = pad(self._ctab), pad(self._dtab)
-        n_tab = self._xstack.shape[2]
-        self._xstack_pad = pad(self._xstack.reshape(-1, n_tab))
-        self._xdiff_pad = pad(self._xdiff.reshape(-1, n_tab))
+        self._has_x = np.zeros((self.n_speakers, self.n_speakers), dtype=np.bool_)  # [i, j]: i leaks into j
+        for i, j in self._xtab:
+            self._has_x[i, j] = True
 
     def template(self, j: int, lag_dec: np.ndarray) -> np.ndarray:
         """Noise-free envelope magnitude of speaker ``j``'s own chirp at (fractional) decimated lags."""
         used = self._h[j] != 0
         k = self._src[j][used]
         w = self._own[j][used] * self._h[j][used] * self.decim  # the filter's response to its own chirp
-        angle = 2 * np.pi * np.outer(np.asarray(lag_dec, float) * self.decim, k - k[0]) / self.nfft
-        phase = np.empty(angle.shape, dtype=np.complex128)  # exp(i angle) (cos and sin: numpy's cexp is slow)
-        np.cos(angle, out=phase.real)
-        np.sin(angle, out=phase.imag)
-        return np.abs((phase * w).sum(axis=1)) / self.nfft  # (no BLAS: its threads cost more than this)
+        lag = np.asarray(lag_dec, dtype=np.float64)
+        return kernels.spectrum_envelope(lag.ravel() * self.decim, k - k[0], w, self.nfft).reshape(lag.shape)
 
     def _bias_table(self, fine: np.ndarray, n: int = 101) -> tuple[np.ndarray, np.ndarray]:
         """Parabola vertex -> true offset, from the template at the lags ``n / _FINE``, ``|n| <= _NEAR``."""
@@ -273,104 +254,31 @@ class MatchedFilterBank:
     def fit_paths_many(self, js: list[int], z: np.ndarray, peaks: list[list[int]], iterations: int = 2,
                        start: list[np.ndarray] | None = None,
                        leading_edge: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
-        """:meth:`fit_paths` of several speakers at once (one numpy pass for all: the per-call cost dominates).
+        """:meth:`fit_paths` of several speakers at once (one compiled call, :func:`frontend.kernels.fit_paths`).
 
         ``z`` is (S, L): row ``s`` is speaker ``js[s]``'s complex correlation; ``peaks[s]`` and
         ``start[s]`` as in :meth:`fit_paths`. Returns ``[(tau, amp), ...]``, one per row.
         """
-        js = np.asarray(js, dtype=np.int64)
-        n_rows, n_lags = z.shape
-        n_paths = np.array([len(p) for p in peaks])
+        n_rows = len(peaks)
+        n_paths = np.array([len(p) for p in peaks], dtype=np.int64)
         width = int(n_paths.max())
-        valid = np.arange(width)[None, :] < n_paths[:, None]  # (S, Pmax): padded paths are not fitted
         pk = np.array([list(p) + [p[0]] * (width - len(p)) for p in peaks], dtype=np.int64)
-        # single-path start: envelope power only at each peak and its two neighbours (all the parabola needs)
-        zp = z[np.arange(n_rows)[:, None, None], _clip_index(pk[:, :, None] + _STEP1, n_lags - 1)]
-        rows = (zp.real ** 2 + zp.imag ** 2).reshape(n_rows * width, 3)
-        tau = self._refine_rows(np.repeat(js, width), rows, np.ones(n_rows * width, dtype=np.int64))
-        tau = tau.reshape(n_rows, width) + pk
-        single = tau[:, 0].copy()
-        if start is not None:
-            for s, st in enumerate(start):
-                tau[s, :len(st)] = st
-        centre_gain = self._ctab[js, self._tab_half * self._tab_step]
-        amp = np.zeros((n_rows, width), dtype=np.complex128)
-        amp[:, 0] = z[np.arange(n_rows), pk[:, 0]] / centre_gain
-        fit = np.nonzero(n_paths > 1)[0]  # a single path keeps its parabola estimate
-        if len(fit):
-            t, a = self._fit_rows(js[fit], z[fit], tau[fit], valid[fit], iterations)
-            tau[fit], amp[fit] = t, a
-        out = []
-        for s in range(n_rows):
-            ts, am = tau[s, :n_paths[s]].copy(), amp[s, :n_paths[s]].copy()
-            if leading_edge:
-                ts[0] = self._leading_edge(int(js[s]), z[s], ts, am)
-            if abs(ts[0] - single[s]) > self.main_lobe_dec / 2:
-                ts[0] = single[s]
-            out.append((ts, am))
-        return out
-
-    def _fit_rows(self, js: np.ndarray, z: np.ndarray, tau: np.ndarray, valid: np.ndarray,
-                  iterations: int) -> tuple[np.ndarray, np.ndarray]:
-        """The alternation of :meth:`fit_paths_many` for rows with two paths or more (padded paths: ``~valid``).
-
-        Written for few numpy calls (their overhead, not the arithmetic, is the cost): a padded path
-        stands on the row's first path with its template columns zeroed; the tables are read
-        through zero-padded copies, so no masks for points beyond a template.
-        """
-        n_rows, n_lags = z.shape
-        width = tau.shape[1]
-        lobe, step = self.main_lobe_dec, self._tab_step
-        padded = not valid.all()
-        keep = valid[:, None, :] if padded else None  # zeroes a padded path's template columns
-        tau = np.where(valid, tau, tau[:, :1]) if padded else tau
-        n_tab = self._ctab.shape[1]
-        tab_row = (js * (n_tab + 1) + 1)[:, None, None]  # into the zero-padded flat tables
-        row_js = np.repeat(js, width)
-        r_col = np.arange(n_rows)[:, None]
-        flat_best = np.arange(n_rows * width) * len(_STEP3)
-        diag = np.arange(width)
-        for _ in range(iterations):
-            centre = np.rint(tau).astype(np.int64)
-            lo_i = np.maximum(centre.min(axis=1) - lobe, 0)
-            hi_i = np.minimum(centre.max(axis=1) + lobe + 2, n_lags)
-            n_fit = int((hi_i - lo_i).max())
-            idx = lo_i[:, None] + _ARANGE[:n_fit]  # (S, N)
-            local = _clip_index(centre[:, :, None] + _STEP3, n_lags - 1)  # (S, P, 7)
-            # a row's points past its own span (rows' spans differ) read the zero pad: out of its fit
-            points = np.concatenate([np.where(idx < hi_i[:, None], idx, _FAR), local.reshape(n_rows, -1)], axis=1)
-            np.minimum(idx, n_lags - 1, out=idx)
-            # template of each row's speaker at every point, for every path: (S, N + 7P, P)
-            # table position (points + half) * step - tau * step: the points are integers and the step an
-            # integer, so the fractional part (the interpolation weight) is the same for every point of a path
-            shift = tau * -step
-            whole = np.floor(shift)
-            f = (shift - whole)[:, None, :]
-            k = (points * step + self._tab_half * step)[:, :, None] + whole.astype(np.int64)[:, None, :]
-            np.maximum(k, -1, out=k)  # -1 and n_tab - 1: the zero pads (0 beyond the template)
-            np.minimum(k, n_tab - 1, out=k)
-            k += tab_row
-            basis = self._ctab_pad[k] + f * self._dtab_pad[k]  # linear interpolation (:meth:`_interp`)
-            if padded:
-                basis *= keep
-            fit_basis = basis[:, :n_fit]
-            fit_h = fit_basis.conj().transpose(0, 2, 1)
-            gram = fit_h @ fit_basis
-            trace = np.diagonal(gram, axis1=1, axis2=2).real.sum(axis=1)
-            gram[:, diag, diag] += (1e-12 * trace)[:, None]
-            amp = np.linalg.solve(gram, fit_h @ z[r_col, idx][:, :, None])[:, :, 0]
-            # residual at each path's 7 local points with the other paths removed
-            loc = basis[:, n_fit:].reshape(n_rows, width, len(_STEP3), width)
-            own = np.diagonal(loc, axis1=1, axis2=3).transpose(0, 2, 1)  # (S, P, 7): path p at its own points
-            others = (loc @ amp[:, None, :, None])[..., 0] - own * amp[:, :, None]
-            r = z[r_col[:, :, None], local] - others
-            rp = (r.real ** 2 + r.imag ** 2).reshape(n_rows * width, len(_STEP3))
-            best = np.argmax(rp[:, 1:-1], axis=1) + 1
-            tau = local.ravel()[flat_best + best] + self._refine_rows(row_js, rp, best)
-            tau = tau.reshape(n_rows, width)
-            if padded:
-                tau = np.where(valid, tau, tau[:, :1])
-        return tau, amp
+        st = np.zeros((n_rows, width))
+        n_start = np.zeros(n_rows, dtype=np.int64)
+        for s, t in enumerate(start or ()):
+            n_start[s] = n = min(len(t), width)
+            st[s, :n] = t[:n]
+        tau, amp, single = kernels.fit_paths(np.asarray(js, dtype=np.int64), np.ascontiguousarray(z, np.complex128),
+                                             pk, n_paths, st, n_start, iterations, self._ctab, self._dtab,
+                                             self._tab_half, self._tab_step, self.main_lobe_dec, self._table_v,
+                                             self._table_t)
+        if leading_edge:
+            for s in range(n_rows):
+                tau[s, 0] = self._leading_edge(int(js[s]), z[s], tau[s, :n_paths[s]], amp[s, :n_paths[s]])
+        # the first path falls back to its single-path estimate if the fit moved it by over half a main lobe
+        moved = np.abs(tau[:, 0] - single) > self.main_lobe_dec / 2
+        tau[moved, 0] = single[moved]
+        return [(tau[s, :n], amp[s, :n]) for s, n in enumerate(n_paths)]
 
     def split_first(self, j: int, z: np.ndarray, tau: np.ndarray, amp: np.ndarray, noise_power: float,
                     min_gain: float, min_power: float) -> float:
@@ -441,30 +349,6 @@ class MatchedFilterBank:
             return float(cand[i] + (0.5 * (a - cc) / den / grid if den < 0 else 0.0))
         return float(cand[i])
 
-    def refine_many(self, j: int, env: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """:meth:`refine` at several peaks ``idx`` of ``env``."""
-        rows = env[np.clip(idx[:, None] + np.arange(-1, 2)[None, :], 0, len(env) - 1)]
-        return self._refine_rows(j, rows, np.ones(len(idx), dtype=np.int64))
-
-    def _refine_rows(self, j: int | np.ndarray, rows: np.ndarray, at: np.ndarray) -> np.ndarray:
-        """Bias-corrected parabola through ``rows[r, at[r] - 1 : at[r] + 2]`` (envelope power), per row.
-
-        ``j``: the speaker, or one per row.
-        """
-        flat = (np.arange(len(at)) * rows.shape[1] + at)[:, None] + _STEP1[None, :]
-        a, b, c = np.sqrt(rows.ravel()[flat]).T
-        den = a - 2 * b + c
-        ok = den < 0
-        vertex = np.where(ok, 0.5 * (a - c) / np.where(ok, den, -1.0), 0.0)
-        if np.ndim(j) == 0:
-            table_v, table_t = self._tables[j]
-            return np.where(ok, np.interp(vertex, table_v, table_t), 0.0)
-        # all speakers' tables in one np.interp (speaker s's shifted by s * _table_shift), each vertex
-        # clamped to its own table's ends first (np.interp's behaviour outside a table)
-        lo, hi = self._table_ends[:, 0][j], self._table_ends[:, 1][j]
-        shifted = np.minimum(np.maximum(vertex, lo), hi) + j * self._table_shift
-        return np.where(ok, np.interp(shifted, self._table_all[0], self._table_all[1]), 0.0)
-
     def cancel_cross_talk(self, j: int, z: np.ndarray, paths: dict[int, tuple[np.ndarray, np.ndarray]],
                           origin: int = 0) -> np.ndarray:
         """``z`` (speaker ``j``'s baseband correlation) minus the other speakers' fitted paths leaking into it.
@@ -478,73 +362,44 @@ class MatchedFilterBank:
 
     def cancel_cross_talk_many(self, js: list[int], z: np.ndarray, paths: dict[int, tuple[np.ndarray, np.ndarray]],
                                origin: int = 0) -> np.ndarray:
-        """:meth:`cancel_cross_talk` for several speakers at once: ``z`` (S, L), row ``s`` speaker ``js[s]``'s."""
-        out = np.array(z, dtype=np.complex128, order="C")  # a copy
-        width = out.shape[1]
-        pairs = [(r, i) for r, j in enumerate(js) for i in paths if i != j and (i, j) in self._xtab]
-        if not pairs:
-            return out
-        # every leaking path into every row at once: its row, source, delay, amplitude, carrier rotation
-        row = np.concatenate([np.full(len(paths[i][0]), r) for r, i in pairs])
-        who = np.concatenate([np.full(len(paths[i][0]), i) for _, i in pairs])
-        tau = np.concatenate([np.asarray(paths[i][0], dtype=float) for _, i in pairs])
-        amp = np.concatenate([np.asarray(paths[i][1]) for _, i in pairs])
-        tgt = np.asarray(js, dtype=np.int64)[row]
-        rot = np.exp(2j * np.pi * ((self._kc[who] - self._kc[tgt]) * ((origin + tau) * self.decim % self.nfft))
-                     / self.nfft)
-        # template position of lag int(tau) + d (d = -half .. half): (d + half - frac(tau)) * step, so the
-        # interpolation weight is one per path and the table index a per-path offset plus d * step
-        start = tau.astype(np.int64)
-        shift = (start - tau) * self._tab_step
-        whole = np.floor(shift)
-        f = (shift - whole)[:, None]
-        n_tab = self._xstack.shape[2]
-        span = np.arange(0, 2 * self._tab_half + 1) * self._tab_step
-        k = span[None, :] + whole.astype(np.int64)[:, None]
-        np.maximum(k, -1, out=k)  # -1 and n_tab - 1: the zero pads
-        np.minimum(k, n_tab - 1, out=k)
-        k += ((tgt * self.n_speakers + who) * (n_tab + 1) + 1)[:, None]
-        d = self._xdiff_pad[k]
-        d = (d.view(np.float64).reshape(*k.shape, 2) * f[:, :, None]).view(np.complex128)[..., 0]  # f * d, real f
-        leak = (amp * rot)[:, None] * (self._xstack_pad[k] + d)
-        # summed into the lags inside each row (real and imaginary parts: bincount is fast), then subtracted
-        m = start[:, None] + np.arange(-self._tab_half, self._tab_half + 1)[None, :]
-        inside = (m >= 0) & (m < width)
-        at = (row[:, None] * width + m)[inside]
-        leak = leak[inside]
-        flat = out.ravel()
-        flat.real -= np.bincount(at, leak.real, minlength=len(flat))
-        flat.imag -= np.bincount(at, leak.imag, minlength=len(flat))
-        return out
+        """:meth:`cancel_cross_talk` for several speakers at once: ``z`` (S, L), row ``s`` speaker ``js[s]``'s.
+
+        One compiled call (:func:`frontend.kernels.cancel_cross_talk`); returns a new array.
+        """
+        src = np.fromiter(paths, dtype=np.int64, count=len(paths))
+        n_paths = np.array([len(t) for t, _ in paths.values()], dtype=np.int64)
+        width = int(n_paths.max()) if len(paths) else 0
+        tau = np.zeros((len(paths), width))
+        amp = np.zeros((len(paths), width), dtype=np.complex128)
+        for g, (t, a) in enumerate(paths.values()):
+            tau[g, :len(t)], amp[g, :len(t)] = t, a
+        return kernels.cancel_cross_talk(np.asarray(js, dtype=np.int64), np.ascontiguousarray(z, np.complex128),
+                                         src, tau, amp, n_paths, self._has_x, self._xstack, self._xdiff, self._kc,
+                                         int(origin), self.decim, self.nfft, self._tab_half, self._tab_step)
 
     def _interp(self, tab: np.ndarray, lag_dec: np.ndarray) -> np.ndarray:
         """Linear interpolation in a template table at decimated lags (0 outside the table)."""
-        x = (np.asarray(lag_dec, float) + self._tab_half) * self._tab_step
-        outside = (x < 0) | (x >= len(tab) - 1)
-        i = _clip_index(x.astype(np.int64), len(tab) - 2)
-        f = x - i
-        out = tab[i] * (1 - f) + tab[i + 1] * f
-        out[outside] = 0.0
-        return out
+        lag = np.asarray(lag_dec, dtype=np.float64)
+        return kernels.template_at(tab, lag.ravel(), self._tab_half, self._tab_step).reshape(lag.shape)
+
+    def residual_power(self, j: int, env: np.ndarray, z: np.ndarray, tau: np.ndarray, amp: np.ndarray,
+                       lo: int, hi: int) -> np.ndarray:
+        """Envelope power of speaker ``j`` with its paths ``(tau, amp)`` removed on lags ``[lo, hi)``.
+
+        ``env`` (L,) is ``|z|^2``, returned (copied) outside ``[lo, hi)``; ``tau`` in decimated samples,
+        indices into ``z`` (L,).
+        """
+        return kernels.residual_power(env, z, self._ctab[j], np.asarray(tau, dtype=np.float64),
+                                      np.asarray(amp, dtype=np.complex128), int(lo), int(hi), self._tab_half,
+                                      self._tab_step)
 
     def refine(self, j: int, env: np.ndarray, i: int) -> float:
         """Sub-sample offset (decimated samples, in [-0.5, 0.5]) of the peak at ``env[i]``.
 
         ``env`` is envelope power; the bias-corrected parabola works on its square root.
         """
-        a, b, c = np.sqrt(env[i - 1:i + 2])
-        den = a - 2 * b + c
-        if den >= 0:
-            return 0.0
-        vertex, true = self._tables[j]
-        return float(np.interp(0.5 * (a - c) / den, vertex, true))
-
-
-def _clip_index(i: np.ndarray, hi: int) -> np.ndarray:
-    """``i`` limited to ``[0, hi]`` in place (np.clip's per-call overhead is ~10 us)."""
-    np.maximum(i, 0, out=i)
-    return np.minimum(i, hi, out=i)
-
+        return float(kernels.parabola_offset(float(env[i - 1]), float(env[i]), float(env[i + 1]), self._table_v[j],
+                                             self._table_t[j]))
 
 def _band_bins(spec: np.ndarray) -> tuple[int, int]:
     """[lo, hi) bins where the chirp spectrum is within BAND_LEVEL_DB of its maximum."""

@@ -36,6 +36,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from frontend import kernels
+
 
 class Pick(NamedTuple):
     """A picked first path: ``index`` into the envelope, ``snr_db``, and ``rel_db`` (first / strongest)."""
@@ -51,12 +53,7 @@ class Pick(NamedTuple):
 
 def local_maxima(env: np.ndarray, lo: int, hi: int) -> np.ndarray:
     """Indices ``i`` in ``[max(lo, 1), min(hi, len - 1))`` with ``env[i-1] <= env[i] > env[i+1]``."""
-    lo, hi = max(lo, 1), min(hi, len(env) - 1)
-    if hi <= lo:
-        return np.zeros(0, dtype=np.int64)
-    mid = env[lo:hi]
-    is_max = (mid >= env[lo - 1:hi - 1]) & (mid > env[lo + 1:hi + 1])
-    return np.nonzero(is_max)[0] + lo
+    return kernels.local_maxima(env, int(lo), int(hi))
 
 
 def pick_first_path(env: np.ndarray, lo: int, hi: int, floor: float, bound: np.ndarray, sidelobe: np.ndarray,
@@ -116,67 +113,35 @@ def first_path_steps(env: np.ndarray, lo: int, hi: int, floor: float, bound: np.
     """:func:`pick_first_path` as a generator, so that the CLEAN fits of several speakers can be batched.
 
     With ``clean``, it may yield the peaks to remove and expects the residual envelope
-    power (like ``env``) sent back; it returns the Pick (or None).
+    power (like ``env``) sent back; it returns the Pick (or None). The loops are
+    compiled (:mod:`frontend.kernels`).
     """
-    cand = local_maxima(env, lo - lookback, hi)
-    if not len(cand):
+    cfar = floor * 10 ** (threshold_db / 10)
+    expect_lo, expect_hi = expect if expect is not None else (0, 0)
+    expect_cfar = floor * 10 ** (expect_threshold_db / 10) if expect is not None else cfar
+    rel = 10 ** (-rel_db / 10)
+    cand, power, s, earlier = kernels.strongest_peak(env, bound, lo, hi, lookback, cfar, expect_lo, expect_hi,
+                                                     expect_cfar, rel)
+    if s < 0:
         return None
-    power = env[cand]
-    cfar = np.full(len(cand), floor * 10 ** (threshold_db / 10))
-    if expect is not None:
-        cfar[(cand >= expect[0]) & (cand < expect[1])] = floor * 10 ** (expect_threshold_db / 10)
-    keep = (power >= cfar) & (power >= bound[cand])
-    cand, power = cand[keep], power[keep]
-    inside = (cand >= lo) & (cand < hi)
-    if not inside.any():
-        return None
-    s = int(np.argmax(np.where(inside, power, -np.inf)))
     strongest = power[s]
     sl_margin = 10 ** (sidelobe_margin_db / 10)
+    reach = len(sidelobe)
     first = s
-    earlier = np.nonzero((cand >= cand[s] - lookback) & (cand < cand[s])
-                         & (power >= strongest * 10 ** (-rel_db / 10)))[0]
-    if len(earlier) and clean:
+    if earlier and clean:
         # CLEAN: remove the strongest paths, then look for an earlier one in what is left
-        later = np.nonzero((cand > cand[s]) & (cand <= cand[s] + len(sidelobe)))[0]
-        later = later[np.argsort(-power[later])][:clean_paths - 1]
-        peaks = [int(cand[s])] + [int(cand[i]) for i in later]
-        res = yield peaks
-        rc = local_maxima(res, int(cand[s]) - lookback, int(cand[s]) - 1)
-        rp = res[rc]
-        dist = np.minimum(np.abs(rc[:, None] - np.array(peaks)[None, :]), len(sidelobe) - 1)
-        lobe_bound = (env[peaks][None, :] * sidelobe[dist]).max(axis=1) * 10 ** (clean_margin_db / 10)
-        rcfar = np.full(len(rc), floor * 10 ** (threshold_db / 10))
-        if expect is not None:
-            rcfar[(rc >= expect[0]) & (rc < expect[1])] = floor * 10 ** (expect_threshold_db / 10)
-        ok = (rp >= rcfar) & (rp >= bound[rc]) \
-            & (rp >= strongest * 10 ** (-rel_db / 10)) & (env[rc] >= lobe_bound)
-        for i in np.nonzero(ok)[0]:
-            # not a side lobe of a stronger peak left in the residual (e.g. the direct path itself)
-            stronger = np.nonzero((rc > rc[i]) & (rp > rp[i]))[0]
-            d = np.minimum(rc[stronger] - rc[i], len(sidelobe) - 1)
-            if len(stronger) and np.any(rp[i] <= rp[stronger] * sidelobe[d] * sl_margin):
-                ok[i] = False
-                continue
-            break
-        if ok.any():
-            c = int(rc[np.argmax(ok)])
-            later_all = np.nonzero((cand > c) & (cand <= c + len(sidelobe)))[0]
-            later_all = later_all[np.argsort(-power[later_all])][:max_later]
+        peaks = np.concatenate([cand[s:s + 1], kernels.later_peaks(cand, power, cand[s], reach, clean_paths - 1)])
+        res = yield peaks.tolist()
+        c = kernels.first_after_clean(env, res, bound, peaks, sidelobe, lookback, cfar, expect_lo, expect_hi,
+                                      expect_cfar, strongest * rel, 10 ** (clean_margin_db / 10), sl_margin)
+        if c >= 0:
             return Pick(index=c, snr_db=float(10 * np.log10(res[c] / floor)),
                         rel_db=float(10 * np.log10(res[c] / strongest)),
-                        later=[int(cand[i]) for i in later_all], floor=floor)
-        earlier = earlier[:0]
-    for c in earlier:
-        later = np.arange(c + 1, len(cand))
-        later = later[power[later] > power[c]]
-        dist = np.minimum(cand[later] - cand[c], len(sidelobe) - 1)
-        if len(later) and np.any(power[c] <= power[later] * sidelobe[dist] * sl_margin):
-            continue  # a side lobe of a stronger, later peak
-        first = int(c)
-        break
-    after = np.nonzero((cand > cand[first]) & (cand <= cand[first] + len(sidelobe)))[0]
-    after = after[np.argsort(-power[after])][:max_later]
-    return Pick(index=int(cand[first]), snr_db=float(10 * np.log10(power[first] / floor)),
-                rel_db=float(10 * np.log10(power[first] / strongest)), later=[int(cand[i]) for i in after],
-                floor=floor)
+                        later=kernels.later_peaks(cand, power, c, reach, max_later).tolist(), floor=floor)
+        earlier = False
+    if earlier:
+        first = kernels.first_not_side_lobe(cand, power, s, lookback, strongest * rel, sidelobe, sl_margin)
+    c = int(cand[first])
+    return Pick(index=c, snr_db=float(10 * np.log10(power[first] / floor)),
+                rel_db=float(10 * np.log10(power[first] / strongest)),
+                later=kernels.later_peaks(cand, power, c, reach, max_later).tolist(), floor=floor)

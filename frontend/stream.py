@@ -21,8 +21,9 @@ Per round: (1) first-path pick per speaker in its search window, gated
 against its track; (2) joint multi-path fit of each first path; (3) cross-talk
 cancellation between speakers and a second fit; (4) arrivals reported, tracks
 updated. Each step runs for all speakers at once (the CLEAN fits of step 1, the
-fits of steps 2 and 3 are one batched fit each): per-call numpy overhead, not
-arithmetic, is the cost of these small problems.
+fits of steps 2 and 3 are one batched fit each), in compiled kernels
+(:mod:`frontend.kernels`): per-call overhead, not arithmetic, is the cost of
+these small problems.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import scipy.ndimage
 
 from fgslam.errors import AudioError
 from fgslam.tools.dataset import Dataset
+from frontend import kernels
 from frontend.chirps import waveform
 from frontend.config import FrontendConfig
 from frontend.matched import MatchedFilterBank
@@ -45,15 +47,6 @@ log = logging.getLogger(__name__)
 
 #: arrivals more than this far below the loudest recent one are not believed (noise-free input), dB
 DYNAMIC_RANGE_DB = 80.0
-
-
-def _median(x: np.ndarray) -> float:
-    """``np.median`` of a 1-D array, without its per-call overhead (same value: partition, mean of the middle)."""
-    k = len(x) // 2
-    if len(x) % 2:
-        return float(np.partition(x, k)[k])
-    part = np.partition(x, (k - 1, k))
-    return float((part[k - 1] + part[k]) / 2)
 
 
 def _median_of(values: list[float]) -> float:
@@ -117,8 +110,14 @@ class StreamingDetector:
         self._hw0 = cfg.search_half_width_s
         self._spread = min(cfg.max_spread_s, 0.45 * self.period_s)
         self._n_period = int(np.ceil(self.period_s / dt))
+        # cross-talk bound: chirp i's leakage into filter j plus the margin (power ratio; 0 for i = j)
+        self._leak = self.mf.cross_talk * (1 - np.eye(self.n_speakers)) * 10 ** (cfg.crosstalk_margin_db / 10)
         # input buffer (samples) and envelope ring (decimated lags), both with the global index of element 0
-        self._audio = np.zeros(0)  # stream samples kept (from _audio_start), for the segments still to come
+        # stream samples kept (from _audio_start), for the segments still to come: a view of _audio_buf
+        # (from _audio_off), which grows by doubling, so a push copies only its block
+        self._audio_buf = np.zeros(0)
+        self._audio_off = 0
+        self._audio = self._audio_buf
         self._audio_start = 0
         self._buf_start = 0  # start of the fixed grid's next segment, samples
         self._env = np.zeros((self.n_speakers, 0), dtype=np.complex128)  # complex baseband correlation
@@ -135,7 +134,7 @@ class StreamingDetector:
         self._misses = np.zeros(self.n_speakers, dtype=np.int64)
         self._pending: list[tuple[int, float] | None] = [None] * self.n_speakers  # unconfirmed jump
         self._next_k: int | None = None
-        self._cached: tuple[int, list[tuple[int, int]]] | None = None
+        self._cached: tuple[int, list[tuple[int, int]], int] | None = None  # next round: windows, need
         self._last_center: tuple[int, float] | None = None
         self.rounds_reported = 0
         self._grid_cap = 0  # fixed-grid lags below this are complete whatever the blocking (_noise_floor)
@@ -150,11 +149,11 @@ class StreamingDetector:
         if self._valid_end is not None:
             raise RuntimeError("push() after flush()")
         if len(block):
-            mag = np.abs(block)
-            self.clipped += int(np.count_nonzero(mag >= self.cfg.clip_level))
-            self.peak_abs = max(self.peak_abs, float(mag.max()))
+            clipped, peak = kernels.clip_count(block, self.cfg.clip_level)
+            self.clipped += clipped
+            self.peak_abs = max(self.peak_abs, peak)
         self.samples_seen += len(block)
-        self._audio = np.concatenate([self._audio, block]) if len(self._audio) else block.copy()
+        self._append(block)
         out: list[Arrival] = []
         while self.samples_seen - self._buf_start >= self.mf.nfft:
             self._segment()
@@ -169,6 +168,17 @@ class StreamingDetector:
             while self._buf_start < n_valid:
                 self._segment()
         return self._advance()
+
+    def _append(self, block: np.ndarray) -> None:
+        """``block`` appended to the kept audio (moved to the buffer's front, or a buffer twice as large, if full)."""
+        n_kept, n = len(self._audio), len(block)
+        if self._audio_off + n_kept + n > len(self._audio_buf):
+            buf = self._audio_buf if 2 * (n_kept + n) <= len(self._audio_buf) else np.empty(2 * (n_kept + n))
+            buf[:n_kept] = self._audio
+            self._audio_buf, self._audio_off = buf, 0
+        end = self._audio_off + n_kept
+        self._audio_buf[end:end + n] = block
+        self._audio = self._audio_buf[self._audio_off:end + n]
 
     def _samples(self, start: int) -> np.ndarray:
         """``nfft`` stream samples from ``start`` (zeros past the end of the stream)."""
@@ -232,6 +242,7 @@ class StreamingDetector:
         drop = min(self._buf_start, self._env_start * self.mf.decim) - self.mf.nfft - self._audio_start
         if drop > 0:
             self._audio = self._audio[drop:]
+            self._audio_off += drop
             self._audio_start += drop
 
     def _noise_floor(self, j: int, lo: int, hi: int) -> float:
@@ -257,15 +268,14 @@ class StreamingDetector:
                     break
                 continue
             if self._cached is None or self._cached[0] != self._next_k:
-                self._cached = (self._next_k, self._windows(self._next_k))
-            windows = self._cached[1]
-            need = self._need(self._next_k, windows)
+                windows = self._windows(self._next_k)
+                self._cached = (self._next_k, windows, self._need(self._next_k, windows))
+            _, windows, need = self._cached  # (the tracks change only when a round is processed)
             if not finished and not self._ready(need):
                 break
             if finished and min(lo for lo, _ in windows) >= self._env_end:
                 break  # this round is past the end of the recording
-            out += self._process_round(self._next_k, windows)
-            self._cached = None
+            out += self._process_round(self._next_k, windows)  # (sets the next round's windows)
         return out
 
     def _acquire(self, finished: bool) -> bool:
@@ -364,7 +374,7 @@ class StreamingDetector:
         # noise floor: median envelope power just before the window, where this speaker's own
         # reverberation has not started (the period median would count it as noise)
         pre = region[j, max(0, lo - self._n_pre):lo]
-        median = _median(pre) if len(pre) >= 16 else self._noise_floor(j, origin + lo, origin + hi)
+        median = kernels.median(pre) if len(pre) >= 16 else self._noise_floor(j, origin + lo, origin + hi)
         # on noise-free input, the floor is bounded by the dynamic range below the loudest recent arrival
         level = level or float(region[:, lo:hi].max())
         floor = max(median, level * 10 ** (-DYNAMIC_RANGE_DB / 10))
@@ -404,10 +414,7 @@ class StreamingDetector:
                 # the residual envelope with the fitted paths removed, where earlier peaks are searched
                 peaks = asked[j]
                 lo_c, hi_c = max(0, min(peaks) - self._lookback - 2), min(region.shape[1], max(peaks) + 2)
-                m = np.arange(lo_c, hi_c)
-                res = region[j].copy()
-                r = zreg[j, lo_c:hi_c] - self.mf._interp(self.mf._ctab[j], m[:, None] - tau[None, :]) @ amp
-                res[lo_c:hi_c] = r.real ** 2 + r.imag ** 2
+                res = self.mf.residual_power(j, region[j], zreg[j], tau, amp, lo_c, hi_c)
                 try:
                     again[j] = steps[j].send(res)
                 except StopIteration as end:
@@ -427,9 +434,7 @@ class StreamingDetector:
         zreg = self._round_env(base + lo_all, base + hi_all, need)
         region = zreg.real ** 2 + zreg.imag ** 2
         # cross-talk bound: other speakers' envelope (max over a chirp length) times their leakage into us
-        near = scipy.ndimage.maximum_filter1d(region, 2 * mf.n_chirp_dec + 1, axis=1, mode="nearest")
-        leak = mf.cross_talk * (1 - np.eye(self.n_speakers)) * 10 ** (cfg.crosstalk_margin_db / 10)
-        bound = (leak[:, :, None] * near[:, None, :]).max(axis=0)
+        bound = kernels.crosstalk_bound(region, self._leak, mf.n_chirp_dec)
         # 1. first-path pick per speaker, gated against the track
         # (all speakers at once with the level before the round; a speaker whose floor the level raised
         # by an earlier speaker's pick changes is picked again -- only on noise-free input)
@@ -472,20 +477,18 @@ class StreamingDetector:
                     if region[j, q] * mf.sidelobe[j, min(q - pick.index, mf.sidelobe.shape[1] - 1)] > negligible * p1:
                         peaks[j].append(q)
         paths = {}
-        if picks:  # all speakers in one numpy pass
+        if picks:  # all speakers in one call
             js = list(picks)
             paths = dict(zip(js, mf.fit_paths_many(js, zreg[js], [peaks[j] for j in js],
                                                    leading_edge=cfg.leading_edge)))
         # 3. remove the neighbours' fitted paths leaking through each filter (cross-talk), fit again
         for _ in range(cfg.crosstalk_iterations if len(paths) > 1 else 0):
-            refit = []
-            for j, (tau, amp) in paths.items():
-                p1 = region[j, int(round(tau[0]))]
-                c = int(round(tau[0]))
-                lo_n, hi_n = max(0, c - mf.n_chirp_dec), c + mf.n_chirp_dec + 1
-                leaks = [region[i, lo_n:hi_n].max() * mf.cross_talk[i, j] for i in paths if i != j]
-                if leaks and max(leaks) > negligible * p1:
-                    refit.append(j)  # else no neighbour loud and near enough to bias this one
+            # only where a neighbour is loud and near enough (within a chirp) to bias the first path
+            js = list(paths)
+            first = np.rint([paths[j][0][0] for j in js]).astype(np.int64)
+            loud = kernels.crosstalk_refit(region, np.array(js, dtype=np.int64), first, mf.cross_talk,
+                                           mf.n_chirp_dec, negligible)
+            refit = [j for j, yes in zip(js, loud) if yes]
             if refit:
                 cleaned = mf.cancel_cross_talk_many(refit, zreg[refit], paths, base + lo_all)
                 fits = mf.fit_paths_many(refit, cleaned, [[int(round(t)) for t in paths[j][0]] for j in refit],
@@ -542,11 +545,12 @@ class StreamingDetector:
             # every speaker lost: acquire again from here, continuing the round count
             self._next_k = None
             self._acq_start = max(self._env_start, min(hi for _, hi in windows) - self._n_period)
+            self._cached = None
             return out
         self._next_k = k + 1
-        self._cached = (k + 1, self._windows(k + 1))
-        keep = min(lo for lo, _ in self._cached[1]) - self._lookback - self._n_pre - mf.n_chirp_dec \
-            - self._n_period - 4
+        nxt = self._windows(k + 1)
+        self._cached = (k + 1, nxt, self._need(k + 1, nxt))
+        keep = min(lo for lo, _ in nxt) - self._lookback - self._n_pre - mf.n_chirp_dec - self._n_period - 4
         self._trim(min(max(self._env_start, keep), self._env_start + self._env.shape[1]))
         if out:
             self.rounds_reported += 1

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.ndimage
 import soundfile as sf
 
 from fgslam.cli.main import main as cli_main
 from fgslam.errors import AudioError
 from fgslam.tools.dataset import Audio, Chirp, Dataset, Emission, Speaker, load_dataset, save_dataset
+from frontend import kernels
 from frontend.chirps import cross_talk_db, design_bank, waveform
 from frontend.config import FrontendConfig
 from frontend.matched import MatchedFilterBank
@@ -34,6 +36,9 @@ PROMPT_TOL_S = 0.0005
 BATCH_TOL_S = 1e-12
 #: range accuracy at 20 dB in-band SNR (per-chirp band), median, m
 NOISY_MEDIAN_M = 0.005
+#: noise-free two-path fit, 2 ms apart: each delay (s) and the amplitude ratio (relative)
+TWO_PATH_TOL_S = 1e-6
+TWO_PATH_AMP_TOL = 0.01
 
 BANK = design_bank(4)
 CHIRPS = [waveform(c, FS_HZ) for c in BANK]
@@ -106,6 +111,34 @@ def test_batched_fits_equal_one_speaker_at_a_time():
         one = mf.cancel_cross_talk(j, z[j], paths)
         assert np.allclose(cleaned[row], one, rtol=0, atol=1e-12 * np.abs(z[j]).max())
         assert not np.allclose(one, z[j])  # the neighbours' leakage was removed
+
+
+def test_two_path_fit_recovers_both_delays_and_amplitudes():
+    """The compiled multi-path fit: a direct path and a 1.5x stronger reflection 2 ms later, noise-free."""
+    mf = MatchedFilterBank(CHIRPS, FS_HZ)
+    truth = schedule(1, first_s=0.01)[0]
+    x = recording(CHIRPS, FS_HZ, truth[None, :], 0.2, echoes=[[(0.002, 1.5)]] * 4)
+    z = mf.baseband(x[:mf.nfft])
+    for j in range(4):
+        lags = np.array([truth[j], truth[j] + 0.002]) / mf.dt_s
+        tau, amp = mf.fit_paths(j, z[j], [int(round(t)) for t in lags])
+        assert np.all(np.abs(tau - lags) * mf.dt_s < TWO_PATH_TOL_S)
+        assert abs(abs(amp[1] / amp[0]) - 1.5) < 1.5 * TWO_PATH_AMP_TOL
+
+
+def test_kernels_equal_their_numpy_definitions():
+    """Sliding-maximum cross-talk bound, median, interpolation: the same values as the numpy/scipy definitions."""
+    rng = np.random.default_rng(7)
+    env = rng.exponential(size=(4, 700)) ** 3
+    leak = rng.uniform(0, 0.01, (4, 4)) * (1 - np.eye(4))
+    near = scipy.ndimage.maximum_filter1d(env, 2 * 60 + 1, axis=1, mode="nearest")
+    assert np.array_equal(kernels.crosstalk_bound(env, leak, 60), (leak[:, :, None] * near[:, None, :]).max(axis=0))
+    for n in (1, 2, 17, 240):
+        x = np.round(rng.uniform(0, 5, n), 1)  # ties too
+        assert kernels.median(x) == np.median(x)
+    xp, fp = np.sort(rng.normal(size=101)), rng.normal(size=101)
+    for x in np.concatenate([rng.normal(0, 2, 200), xp]):
+        assert kernels.interp(x, xp, fp) == np.interp(x, xp, fp)
 
 
 def test_clean_recording_all_rounds_exact():
