@@ -12,7 +12,10 @@ Tolerances (physical units):
 - clock line by consensus with 35 % clustered wrong offsets: offset to < 1 mm, drift to < 0.05 mm/round;
 - robust ring search and refinement with 20 % echoes (0.5-2.5 m late): speaker to < 30 cm / 2 cm;
 - constant-velocity factor: error equal to the analytic second difference to 1e-9 (m/s);
-- SNR weighting: per-arrival sigma factor equal to the amplitude ratio 10^(dB/20) (exact), solve < 2 cm.
+- SNR weighting: per-arrival sigma factor equal to the amplitude ratio 10^(dB/20) (exact), solve < 2 cm;
+- LM to convergence (``converged_m`` = 1 mm; 20 % late picks, robust kernel): every pose and speaker within
+  ``CONVERGED_TOL_M`` = 1.5 mm of the optimum (LM run 2000 iterations with no tolerance), where GTSAM's
+  relative-decrease test alone (1e-3) stops more than 2 mm short (measured 2.1-2.9 mm; 1-6 cm from audio).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ EXACT_M = 1e-3
 LATENCY_TOL_S = 15e-6
 DRIFT_TOL_PPM = 0.5
 ROBUST_TOL_M = 0.02
+CONVERGED_TOL_M = 1.5e-3
 
 NOISE_FREE = dict(arrival_sigma_s=0.0, odo_scale_error=0.0, odo_heading_rw_rad_per_sqrt_m=0.0,
                   odo_heading_bias_rad_per_m=0.0, start_prior_sigma_m=1e-4, duration_s=25.0,
@@ -380,3 +384,38 @@ def test_pose_sigmas_are_per_map_axis():
 def test_max_range_sigma_below_range_sigma_is_refused():
     with pytest.raises(ConfigError, match=r"max_range_sigma_m = 0.001, expected >= range_sigma_m"):
         GraphConfig(range_sigma_m=0.003, max_range_sigma_m=0.001)
+
+
+@pytest.mark.parametrize("seed, kw", [
+    (3, dict(n_speakers=6, duration_s=30.0, arrival_sigma_s=50e-6, latency_ms=0.3)),
+    (6, dict(duration_s=20.0, arrival_sigma_s=30e-6, known_speakers=2, start_prior_sigma_m=0.005)),
+])
+def test_lm_iterates_to_the_optimum_not_to_a_small_relative_decrease(seed, kw):
+    # robust kernels make Gauss-Newton converge linearly: the relative-decrease test stops while the
+    # estimate is still moving along weakly determined directions; the distance-left test does not
+    from fgslam.backend.init import InitConfig, initialize_window, propagate
+    from fgslam.backend.optimize import levenberg_marquardt
+    from fgslam.backend.solve import CONVERGED_M, make_problem, round_ordering
+
+    ds, _ = make_dataset(SyntheticConfig(seed=seed, **kw))
+    rng = np.random.default_rng(seed)
+    late = rng.random(len(ds.arrivals.t_s)) < 0.2
+    ds.arrivals.t_s = ds.arrivals.t_s + late * rng.exponential(0.03 / ds.speed_of_sound_mps, len(late))
+    problem = make_problem(ds, GraphConfig(estimate_latency="latency_ms" in kw))
+    st, n = initialize_window(problem, InitConfig())
+    st = propagate(problem, st, n, InitConfig())
+    K = len(problem.rounds)
+    values = problem.values(st, 0, K, True)
+    ordering = round_ordering(problem, values)
+    graph = problem.round_factors(0, K)
+    graph.push_back(problem.frame_factors("map", st))
+    optimum = problem.state(levenberg_marquardt(graph, values, 2000, 0.0, ordering=ordering)[0], K, st)
+
+    def distance(converged_m):
+        res = problem.state(levenberg_marquardt(graph, values, 100, 1e-3, ordering=ordering,
+                                                converged_m=converged_m)[0], K, st)
+        return max(np.linalg.norm(res.position_m - optimum.position_m, axis=1).max(),
+                   np.nanmax(np.linalg.norm(res.speakers_m - optimum.speakers_m, axis=1)))
+
+    assert distance(CONVERGED_M) < CONVERGED_TOL_M
+    assert distance(None) > 2e-3

@@ -21,6 +21,11 @@ to be unique and close to the truth. Tolerances (physical units):
   exchange succeeds without a re-bootstrap and ends within ``VS_BATCH_M`` of
   batch (without re-adding the links, iSAM2 ordered B and D first and
   Cholesky failed: "indeterminate ... near c...", two re-bootstraps);
+* without odometry the model refit (shared by both solvers) takes the
+  within-round motion from the solution first and fits the noise only in the
+  next pass (from a 10 cm start, the fitted sigma is then below
+  ``NOISE_FIT_MAX_M`` = 2 cm; the simulated timing noise is 1 cm, and the
+  residuals of 4 speakers fixing x, y and the offset of a round are smaller);
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -49,6 +54,7 @@ SIGMA_UM = 100.0
 VS_BATCH_M = 0.01
 SAME_LOOP_M = 0.005
 REFIT_VS_BATCH_M = 0.005
+NOISE_FIT_MAX_M = 0.02
 QUIET = Isam2Config(progress=False)
 
 
@@ -186,3 +192,26 @@ def test_without_relinking_the_latency_refit_fails_and_rebootstraps(latency_late
     monkeypatch.setattr(isam2.Isam2Tracker, "_latency_links", lambda self: ([], gtsam.NonlinearFactorGraph()))
     est = solve_isam2(ds, cfg)
     assert est.info["rebootstraps"] >= 1
+
+
+def test_without_odometry_the_refit_takes_the_motion_first_then_the_noise():
+    # the within-round motion of a round came from the initial track (batch) or from the track as it was when
+    # the round came in (iSAM2): noise fitted at such a solution differed between the solvers
+    from fgslam.backend.graph import LATE_PASSES
+    from fgslam.backend.init import InitConfig, initialize_window, propagate
+    from fgslam.backend.solve import batch_refine, make_problem, round_ordering
+
+    ds, _ = make_dataset(SyntheticConfig(seed=7, odometry=False, known_speakers=3, n_speakers=4, duration_s=15.0,
+                                         arrival_sigma_s=1e-2 / 343.0))  # 1 cm
+    problem = make_problem(ds, GraphConfig(late_robust_k=0.0))
+    st, n = initialize_window(problem, InitConfig())
+    st = propagate(problem, st, n, InitConfig())
+    values = problem.values(st, 0, len(problem.rounds), True)
+    _, _, final, _ = batch_refine(problem, st, values, problem.cfg, round_ordering(problem, values))
+    assert isam2.refit_passes(problem) == LATE_PASSES + 2
+    wrong = problem.cfg.max_range_sigma_m  # 10 cm: far from the simulated 1 cm
+    problem.speaker_sigma_m[:] = wrong
+    assert isam2.refit_model(problem, final, None, 0)  # the motion only: solve again
+    assert np.all(problem.speaker_sigma_m == wrong)
+    assert isam2.refit_model(problem, final, None, 1)  # now the noise
+    assert np.all(problem.speaker_sigma_m[problem.active] < NOISE_FIT_MAX_M), problem.speaker_sigma_m

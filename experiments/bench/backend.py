@@ -6,7 +6,12 @@ and the 3D hall (8 m x 6 m x 3 m, 6 speakers, RT60 0.5 s). Each dataset goes
 through the frontend (``frontend.pipeline.detect``) and then both backends; no
 ground truth is used except to score. Printed per case: speaker error (median,
 max), trajectory RMSE (raw, and after rigid alignment), batch time, iSAM2
-update time (median, p95, max), and the largest iSAM2-vs-batch difference.
+update time (median, p95, max), the largest iSAM2-vs-batch difference, and how
+many batch re-solves the iSAM2 tracker made (fixed lag: at finish, when a
+speaker's fixed linearisation went stale or the noise refit came after rounds
+were marginalised; + re-bootstraps after a failed update): where there are
+any, iSAM2's final estimate comes from them. ``--isam2-lag-s 0`` runs full
+iSAM2 (no re-solves at finish).
 To tell backend from frontend errors, the last column scores the frontend's
 arrivals against groundtruth/arrivals.csv (scoring only): the share of arrivals
 more than 10 cm (c x time) off, for the worst speaker.
@@ -22,6 +27,7 @@ Simulated datasets and their arrivals are cached in /tmp/fgslam-bench-cache/bank
 
     python experiments/bench/backend.py            # all cases + scaling 1k/5k/10k
     python experiments/bench/backend.py --quick    # two cases + scaling 1k
+    python experiments/bench/backend.py --no-scaling --isam2-lag-s 0   # the cases with full iSAM2
 """
 
 from __future__ import annotations
@@ -123,12 +129,13 @@ def worst_share_off(ds, limit_m: float = 0.1) -> float:
                for j in np.unique(ds.arrivals.speaker))
 
 
-def run_case(case: Case, duration_s: float, truth_arrivals: bool = False) -> dict:
+def run_case(case: Case, duration_s: float, truth_arrivals: bool = False, lag_s: float = 30.0) -> dict:
     ds, t_fe = dataset(case, duration_s)
     fe_off = 0.0 if truth_arrivals else worst_share_off(ds)
     if truth_arrivals:  # diagnostic only: the backend on exact arrivals isolates it from the frontend
         ds.arrivals = ds.truth.arrivals
-    cfg = {"graph": GraphConfig(estimate_latency=case.latency_ms > 0), "isam2": Isam2Config(progress=False)}
+    cfg = {"graph": GraphConfig(estimate_latency=case.latency_ms > 0),
+           "isam2": Isam2Config(progress=False, lag_s=lag_s)}
     t0 = time.perf_counter()
     batch = solve_batch(ds, cfg)
     t_batch = time.perf_counter() - t0
@@ -139,7 +146,9 @@ def run_case(case: Case, duration_s: float, truth_arrivals: bool = False) -> dic
             "spk_med": mb["speaker_error"]["median_m"], "spk_max": mb["speaker_error"]["max_m"],
             "rmse": mb["trajectory"]["rmse_m"], "rmse_al": mb["trajectory_aligned"]["rmse_m"],
             "i_spk_max": mi["speaker_error"]["max_m"], "i_rmse": mi["trajectory"]["rmse_m"],
-            "batch_s": t_batch, "upd": isam.info["update_ms"], "diff": diff}
+            "batch_s": t_batch, "upd": isam.info["update_ms"], "diff": diff,
+            # batch solves inside iSAM2: re-solves at finish (fixed lag) and re-bootstraps after a failed update
+            "resolves": isam.info["final_resolves"], "rebootstraps": isam.info["rebootstraps"]}
 
 
 #: iSAM2 modes of the scaling run: label -> [isam2] settings
@@ -181,6 +190,8 @@ def main() -> None:
     ap.add_argument("--duration-s", type=float, default=30.0, help="simulated recording length (default 30 s)")
     ap.add_argument("--no-scaling", action="store_true", help="skip the 1k/5k/10k scaling run")
     ap.add_argument("--no-cases", action="store_true", help="only the scaling run")
+    ap.add_argument("--isam2-lag-s", type=float, default=30.0,
+                    help="[isam2] lag_s of the cases' iSAM2 runs (default 30; 0 = full iSAM2)")
     ap.add_argument("--truth-arrivals", action="store_true",
                     help="diagnostic: feed the backend groundtruth/arrivals.csv instead of the frontend's output "
                          "(not an end-to-end result)")
@@ -190,18 +201,21 @@ def main() -> None:
     cases = [c for c in CASES if (not args.quick or c.name in QUICK) and not args.no_cases]
     source = "ground-truth arrivals (diagnostic)" if args.truth_arrivals else "end to end from audio"
     if cases:
-        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings); {TARGETS}\n")
+        mode = "full iSAM2" if args.isam2_lag_s <= 0 else f"iSAM2 lag {args.isam2_lag_s:g} s"
+        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings, {mode}); {TARGETS}\n"
+              "re-solves = batch re-solves inside iSAM2 at finish (fixed lag, stale linearisation or a noise refit "
+              "after rounds were marginalised) + re-bootstraps after a failed update\n")
     head = (f"{'case':<32}{'spk med':>9}{'spk max':>9}{'RMSE':>8}{'RMSE al':>9}{'iS spk':>8}{'iS RMSE':>9}"
-            f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}{'arr>10cm':>9}")
+            f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}{'re-solves':>10}{'arr>10cm':>9}")
     if cases:
         print(head + "\n" + "-" * len(head))
     for case in cases:
-        r = run_case(case, args.duration_s, args.truth_arrivals)
+        r = run_case(case, args.duration_s, args.truth_arrivals, args.isam2_lag_s)
         u = r["upd"]
         print(f"{r['case']:<32}{r['spk_med'] * 100:>7.2f}cm{r['spk_max'] * 100:>7.2f}cm{r['rmse'] * 100:>6.2f}cm"
               f"{r['rmse_al'] * 100:>7.2f}cm{r['i_spk_max'] * 100:>6.2f}cm{r['i_rmse'] * 100:>7.2f}cm"
               f"{r['diff'] * 100:>6.2f}cm{r['batch_s']:>7.2f}s{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}"
-              f"{r['fe_off'] * 100:>8.0f}%", flush=True)
+              f"{r['resolves']:>6d} + {r['rebootstraps']:<1d}{r['fe_off'] * 100:>8.0f}%", flush=True)
     if args.no_scaling:
         return
     if cases:

@@ -135,9 +135,17 @@ def bench(path: Path, speed: float | None, lag_s: float, block_size: int, lookah
             "rounds": metrics["info"]["n_rounds"], "latency": on["latency_ms"], "session": on["session_ms"],
             "delay": on["stream_delay_ms"], "bootstrap_ms": on["bootstrap_latency_ms"], "speed_x": on["speed_x"],
             "rmse_m": metrics.get("trajectory", {}).get("rmse_m"), "rebootstraps": metrics["info"]["rebootstraps"],
-            "polish": metrics["info"].get("final_polish") or {},
+            "polish": metrics["info"].get("final_polish") or {}, **_solver(metrics["info"]),
             "lag_s": cfg["isam2"].lag_s, **_memory(on["rss_mb"], metrics["info"]["bootstrap_rounds"]),
             **_compare(ds, arrivals, cfg, t_s, xyz, speakers)}
+
+
+def _solver(info: dict) -> dict:
+    """The estimator's two largest parts per round: the iSAM2 update (median, p95, mean, ms) and the tracker's
+    work before it (prediction, factors, values: median ms)."""
+    u = np.asarray(info.get("update_times_s") or [np.nan]) * 1e3
+    return {"update": {"median": float(np.median(u)), "p95": float(np.percentile(u, 95)), "mean": float(u.mean())},
+            "predict_ms": info.get("predict_ms_median", float("nan"))}
 
 
 def _arrivals_cache(path: Path) -> Path:
@@ -182,7 +190,7 @@ def replay(path: Path, lag_s: float) -> dict:
     return {"mode": "estimator only (replayed arrivals)", "dataset": ds.name, "stream_s": stream_s,
             "rounds": est.info["n_rounds"], "latency": stats, "session": cpu_stats, "delay": None,
             "bootstrap_ms": 1e3 * session.bootstrap_s, "speed_x": stream_s / wall, "rmse_m": None,
-            "polish": est.info.get("final_polish") or {},
+            "polish": est.info.get("final_polish") or {}, **_solver(est.info),
             "rebootstraps": session.rebootstraps, "lag_s": cfg["isam2"].lag_s,
             **_memory(rss, est.info["bootstrap_rounds"]),
             **_compare(ds, arr, cfg, est.t_s, est.position_m, est.speakers),
@@ -211,6 +219,10 @@ def table(r: dict) -> str:
          f"{lat['median']:.1f} / {lat['p95']:.1f} / {lat['max']:.1f}", "(block in -> pose out)"),
         ("  estimator part median / p95 / max (ms)" if r["delay"] else "  CPU time median / p95 / max (ms)",
          f"{ses['median']:.1f} / {ses['p95']:.1f} / {ses['max']:.1f}", ""),
+        ("  iSAM2 update median / p95 / mean (ms)",
+         f"{r['update']['median']:.2f} / {r['update']['p95']:.2f} / {r['update']['mean']:.2f}",
+         "(p95: relinearisation checks, chunks leaving the lag)"),
+        ("  prediction and factors, median (ms)", f"{r['predict_ms']:.2f}", "(the tracker's work before the update)"),
         ("bootstrap round latency (ms)", f"{r['bootstrap_ms']:.0f}", ""),
         ("stream delay median / p95 (ms)", f"{dly['median']:.1f} / {dly['p95']:.1f}", "(look-ahead + block fill)"),
         ("speed (x real time)", f"{r['speed_x']:.1f}", f">= {TARGETS['speed (x real time)']:g}"),

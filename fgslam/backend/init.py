@@ -669,3 +669,109 @@ def _localize_block(problem: Problem, st: State, idx: np.ndarray, last: int) -> 
             theta, _ = align_yaw(src, dst)
             st.yaw_rad[idx] = r.odo_yaw_rad[idx] + theta
     st.position_m[idx], st.bias_m[idx] = x, b
+
+
+def predict_round(problem: Problem, st: State, i: int) -> None:
+    """Round ``i`` of ``st`` predicted from round ``i - 1`` and localised, in place.
+
+    The one-round block of :func:`propagate` -- the same prediction, priors and
+    damped robust Gauss-Newton as :func:`_localize_block` and :func:`localize`
+    (:func:`_localize_one`) -- written for a single round: the online tracker
+    predicts every new round, and the block code's array machinery cost it more
+    than the iSAM2 update (0.57 ms a round against 0.5 ms; this: 0.19 ms,
+    docs/online.md).
+    """
+    r, d, cfg = problem.rounds, problem.d, problem.cfg
+    last = i - 1
+    # predict the position: odometry increment from the last estimate, or constant velocity
+    if problem.has_odometry:
+        body = _rot(r.odo_yaw_rad[last], d).T @ (r.odo_position_m[i] - r.odo_position_m[last])
+        x_pred = st.position_m[last] + _rot(st.yaw_rad[last], d) @ body
+        st.yaw_rad[i] = st.yaw_rad[last] + r.odo_yaw_rad[i] - r.odo_yaw_rad[last]
+        path = float(np.sqrt(body @ body))
+        sig_x = 0.05 + problem.odo_sigma_per_m * path + 0.5 * problem.odo_sigma_yaw_per_m * path ** 2
+    else:
+        j0 = max(0, last - 5)
+        dt_hist = r.t_s[last] - r.t_s[j0]
+        v = (st.position_m[last] - st.position_m[j0]) / dt_hist if dt_hist != 0 else np.zeros(d)
+        dt = r.t_s[i] - r.t_s[last]
+        x_pred = st.position_m[last] + dt * v
+        st.yaw_rad[i] = st.yaw_rad[last]
+        sig_x = 0.1 + cfg.motion_sigma_mps * abs(dt)
+    # predict the offset: least-squares line through the last 31 offsets (stable clock), or free
+    if problem.clock == "stable":
+        h0 = max(0, last - 30)
+        kk, bb = r.k[h0:last + 1].astype(float), st.bias_m[h0:last + 1]
+        if len(kk) >= 2:
+            k_mean = kk.sum() / len(kk)
+            kc = kk - k_mean
+            b_pred = bb.sum() / len(bb) + (kc @ bb) / (kc @ kc) * (r.k[i] - k_mean)
+        else:
+            b_pred = st.bias_m[last]
+        sig_b = 0.03 + 0.001 * abs(r.k[i] - r.k[last])
+    else:
+        b_pred, sig_b = st.bias_m[last], 1e3
+    # the round's used arrivals, microphone offsets in the map frame
+    lo, hi = problem.m_start[i], problem.m_start[i + 1]
+    m = lo + np.nonzero(problem.mark[lo:hi])[0]
+    j = r.speaker[m]
+    off = r.sensor_offset_m[m] @ _rot(st.yaw_rad[i], d).T
+    x, b = _localize_one(off, r.range_m[m] - st.latency_m[j], st.speakers_m[j], x_pred, float(b_pred),
+                         float(sig_x), float(sig_b), 3 * cfg.range_sigma_m, cfg.range_sigma_m)
+    if problem.has_odometry:
+        # heading: as _localize_block, from the odometry path onto the localised one when it is long enough
+        step_xy = r.odo_position_m[i, :2] - r.odo_position_m[last, :2]
+        if step_xy @ step_xy > 0.3 ** 2:
+            theta, _ = align_yaw(np.vstack([r.odo_position_m[last], r.odo_position_m[i]]),
+                                 np.vstack([st.position_m[last], x]))
+            st.yaw_rad[i] = r.odo_yaw_rad[i] + theta
+    st.position_m[i], st.bias_m[i] = x, b
+
+
+def _rot(yaw_rad: float, d: int) -> np.ndarray:
+    """One rotation about z, (d, d) (:func:`rotation` for a single angle, without its array overhead)."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, -s], [s, c]]) if d == 2 else np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _localize_one(p_off_m: np.ndarray, z_m: np.ndarray, s_m: np.ndarray, x0_m: np.ndarray, b0_m: float,
+                  sigma_x_m: float, sigma_b_m: float, huber_m: float, sigma_m: float,
+                  iterations: int = 15) -> tuple[np.ndarray, float]:
+    """:func:`localize` for one round: position (d,) m and offset (m) given the speakers.
+
+    The same iterations (annealed Huber scale, 0.3 m trust region, the same stop)
+    on the round's (M,) arrivals alone, but the annealing starts at the scale that
+    covers the residuals of the prediction: the wider ones before it weigh every
+    arrival alike (least squares), as that one does, and only repeated its step.
+    Three iterations instead of seven or eight; the result is that of
+    :func:`localize` within 1 um in most rounds, within 0.5 mm where an outlier
+    arrival takes another path through the robust weights.
+    """
+    d = len(x0_m)
+    u0 = np.append(x0_m, b0_m)
+    u = u0.copy()
+    prior = np.append(np.full(d, 1.0 / sigma_x_m ** 2), 1.0 / sigma_b_m ** 2)
+    jac = np.ones((len(z_m), d + 1))
+    diff = x0_m + p_off_m - s_m
+    r0 = float(np.abs(np.sqrt(np.einsum("ij,ij->i", diff, diff)) + b0_m - z_m).max(initial=huber_m))
+    start = min(max(0, int(np.floor(np.log2(0.5 / r0)))), int(np.ceil(np.log2(0.5 / huber_m))))
+    for it in range(start, start + iterations):
+        diff = u[:d] + p_off_m - s_m
+        dist = np.maximum(np.sqrt(np.einsum("ij,ij->i", diff, diff)), 1e-6)
+        res = dist + u[d] - z_m
+        # annealed Huber scale: wide while the prediction may be far off, then down to huber_m
+        scale = max(huber_m, 0.5 * 0.5 ** it)
+        w = np.minimum(1.0, scale / np.maximum(np.abs(res), 1e-12)) / sigma_m ** 2
+        jac[:, :d] = diff / dist[:, None]
+        wj = jac * w[:, None]
+        h = jac.T @ wj
+        h[np.diag_indices(d + 1)] += prior
+        step = np.linalg.solve(h, -prior * (u - u0) - wj.T @ res)
+        # trust region: at most 0.3 m per iteration, so a far prediction cannot jump to another basin
+        norm = float(np.sqrt(step @ step))
+        if norm > 0.3:
+            step *= 0.3 / norm
+        u += step
+        if np.abs(step).max() < 1e-6 and scale == huber_m:
+            break
+    return u[:d], float(u[d])

@@ -37,8 +37,8 @@ import numpy as np
 from gtsam.symbol_shorthand import B, D, L, S, X
 
 from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
-from fgslam.backend.init import InitConfig, initialize_window, propagate
-from fgslam.backend.optimize import levenberg_marquardt
+from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
+from fgslam.backend.optimize import largest_change, levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
 
 log = logging.getLogger(__name__)
@@ -47,6 +47,12 @@ log = logging.getLogger(__name__)
 MIN_LAG_PERIODS = 3
 #: fixed lag: at finish, a speaker further than this from its (fixed) linearisation point is re-solved in batch
 STALE_LINEARIZATION_M = 0.01
+#: the batch solves (and the tracker's re-solves) iterate until the estimated distance to the optimum is below
+#: this, and the tracker's final iterations until they move no coordinate by more than this, m (or rad): GTSAM's
+#: relative-decrease test alone stopped 1-6 cm short (:func:`fgslam.backend.optimize.levenberg_marquardt`)
+CONVERGED_M = 1e-3
+#: full iSAM2: the final iterations stop after this many in a row that did not lower the error (the best is kept)
+FINAL_PATIENCE = 3
 TIE_SIGMA_M = 1e-5  #: sigma of the equality between a speaker's (or latency's) variables of consecutive segments
 
 
@@ -79,7 +85,9 @@ class Isam2Config:
     #: previous ones by an exact equality, so an update touches only the current segment's factors on
     #: them (0: one variable each for the whole recording)
     segment_rounds: int = 200
-    final_iterations: int = 3
+    #: at most this many final iterations (fixed lag: cycles of ``relinearize_skip`` updates) after the last
+    #: round; they stop once the estimate moves by less than 1 mm (:meth:`Isam2Tracker.finish`)
+    final_iterations: int = 20
     final_relinearizations: int = 0
     progress: bool = True
 
@@ -183,7 +191,6 @@ class Isam2Tracker:
         if 0 < self.lag_s < min_lag_s:
             raise ConfigError(f"[isam2] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or at least "
                               f"{MIN_LAG_PERIODS} emission periods ({min_lag_s:g} s)")
-        self._one = InitConfig(**{**icfg.__dict__, "block_rounds": 1})  # predictions: one round at a time
         self.params = gtsam.ISAM2Params()
         self.params.setRelinearizeThreshold(relinearize_thresholds(problem.d, acfg))
         self.params.relinearizeSkip = acfg.relinearize_skip
@@ -203,6 +210,7 @@ class Isam2Tracker:
         self.rebootstraps = 0
         self.final_resolves = 0  # fixed lag: batch re-solves at finish (:meth:`_relinearize_stale`)
         self.refit_passes = 0  # noise refits at finish that changed the model (:meth:`refit_noise`)
+        self.final_iterations_run = 0  # iterations (fixed lag: cycles) run by :meth:`finish`
         self.frozen = 0  # rounds [0, frozen) read for the last time (marginalised, or about to be)
         #: speaker segments (full iSAM2 only): segment c > 0 holds L(c*J + j) and D(c*J + j) for L(j), D(j)
         self.segment_rounds = acfg.segment_rounds if self.lag_s <= 0 else 0
@@ -213,6 +221,8 @@ class Isam2Tracker:
         self._arrivals_prev: tuple[int, list[int], list[int]] | None = None
         #: every round's arrival factors: their indices in the solver and in graph_all (for :meth:`refit_noise`)
         self._arrival_idx: dict[int, tuple[list[int], list[int]]] = {}
+        #: buffers with room for more rounds behind the round arrays of ``st`` (:meth:`_grown`)
+        self._room: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ the loop
     def bootstrap(self, st: State, n: int) -> None:
@@ -248,7 +258,8 @@ class Isam2Tracker:
         problem = self.problem
         tp = time.perf_counter()
         # predict round i from the latest estimate (odometry or constant velocity, then local multilateration)
-        st = propagate(problem, grow(self.st, i + 1), i, self._one, i + 1)
+        st = self._grown(i + 1)
+        predict_round(problem, st, i)
         # without odometry the motion within a round comes from the track: round i backwards only, and the
         # previous round again, now centred on its neighbours (as the batch solver does), its arrival
         # factors replaced in this update
@@ -269,11 +280,13 @@ class Isam2Tracker:
         self.predict_ms.append(1e3 * (time.perf_counter() - tp))
         tu, tc = time.perf_counter(), time.process_time()
         base = self.graph_all.size()
+        rebootstrapped = False
         try:
             idx = self._update(g, v, i, st, remove)
         except RuntimeError as exc:
             # indeterminate or diverged: re-bootstrap from a batch solve of everything so far
             self.rebootstraps += 1
+            rebootstrapped = True
             log.warning("iSAM2 update of round %d failed (%s); re-bootstrapping with a batch solve",
                         problem.rounds.k[i], _one_line(exc, 100))
             self._push(g, n_new, refresh)
@@ -300,9 +313,33 @@ class Isam2Tracker:
         self.update_ms.append(1e3 * (time.perf_counter() - tu))
         self.update_cpu_ms.append(1e3 * (time.process_time() - tc))
         self.n_rounds = i + 1
-        # keep the latest pose and offset for the next prediction
-        self.read_round(st, i)
+        # keep the latest pose and offset for the next prediction (a fresh solver: the whole estimate is there)
+        if rebootstrapped:
+            self.read_round(st, i)
+        else:
+            self._read_new(st, i, v)
         self.st = st
+
+    def _grown(self, n: int) -> State:
+        """:func:`grow` of the latest estimate to ``n`` rounds, a new state, without copying every round.
+
+        Its round arrays are the first ``n`` rows of buffers with room (doubled
+        when full), shared with the latest estimate's (only new rows are written
+        before it becomes the latest); :func:`grow` copied them all, every round.
+        """
+        st, room = self.st, self._room
+        k = len(st.bias_m)
+        arrays = (st.position_m, st.yaw_rad, st.bias_m)
+        if n <= k:
+            return st.copy()
+        ours = room is not None and all(a.base is b and a.__array_interface__["data"][0]
+                                        == b.__array_interface__["data"][0] for a, b in zip(arrays, room))
+        if not ours or n > len(room[0]):  # a state from elsewhere (bootstrap, re-solve), or full: new room
+            room = tuple(np.zeros((max(2 * n, 1024),) + a.shape[1:]) for a in arrays)
+            for a, b in zip(arrays, room):
+                b[:k] = a
+            self._room = room
+        return State(room[0][:n], room[1][:n], st.speakers_m, room[2][:n], st.latency_m)
 
     def _push(self, g: gtsam.NonlinearFactorGraph, n_new: int, refresh: bool) -> None:
         """Round i's factors (the first ``n_new`` of ``g``) into graph_all, the refreshed ones in place."""
@@ -330,33 +367,68 @@ class Isam2Tracker:
     def finish(self) -> gtsam.Values:
         """Final iterations; the estimate of every round so far and of the speakers and latencies.
 
-        First the noise model is refitted as the batch does (:meth:`refit_noise`).
-        Fixed lag, before and after it: when a speaker has moved more than
+        iSAM2 iterates to convergence (:meth:`_converge`), the noise model is
+        refitted there as the batch does after its first solve
+        (:meth:`refit_noise`), and iSAM2 iterates to convergence again. Fixed
+        lag, before and after the refit: when a speaker has moved more than
         ``STALE_LINEARIZATION_M`` from the linearisation point the marginal
-        prior fixed it at, everything is re-solved in batch (``info["final_resolves"]``).
-        Full iSAM2: up to ``final_iterations`` relinearisations of every factor
-        with a full back-substitution, each kept only while it lowers the error
-        of the whole graph (an undamped Gauss-Newton step on robust costs can
-        overshoot). Fixed lag: ``final_iterations`` updates of the window;
-        marginalised rounds keep their last estimate.
+        prior fixed it at, everything is re-solved in batch
+        (``info["final_resolves"]``); marginalised rounds keep their last
+        estimate. The iterations stop once none moves a coordinate by more than
+        ``CONVERGED_M`` (``info["final_iterations"]`` counts them): with the
+        robust kernels each step is only 0.5-0.85 of the previous one
+        (:func:`fgslam.backend.optimize._iterate`), and the former three
+        iterations left the estimate up to 1-3 cm short of its optimum.
         """
         n = self.n_rounds
         # fixed lag: speakers that moved on after rounds left the window are solved again in batch, so that
         # the noise refit starts from the optimum, and again after it, so that the smoother ends linearised
-        # near the optimum
+        # near the optimum; iSAM2's own iterations before the refit too: the batch fits the model at its
+        # solution, and the 3D hall's estimate was 21 cm from it after the last update (full iSAM2)
         self._relinearize_stale(n)
+        self._converge()
         self.refit_passes += self.refit_noise()
         self._relinearize_stale(n)
+        result = self._converge()
         if self.lag_s > 0:
+            return self.current(self.st, n)
+        for _ in range(self.acfg.final_relinearizations):
+            # relinearise every factor at the estimate in a fresh iSAM2 and take one Gauss-Newton step
+            self.isam = gtsam.ISAM2(self.params)
+            self.isam.update(self.graph_all, result)
+            result = self.isam.calculateBestEstimate()
+        return result
+
+    def _converge(self) -> gtsam.Values:
+        """iSAM2's own iterations until no coordinate moves by more than ``CONVERGED_M``; the estimate.
+
+        Full iSAM2: up to ``final_iterations`` forced relinearisations with a full
+        back-substitution; an undamped Gauss-Newton step on robust costs can
+        overshoot, so the one with the lowest error of the whole graph is
+        returned, and they stop after ``FINAL_PATIENCE`` in a row that did not
+        lower it (stopping at the first one left 2d-6spk-lat 2.5 cm from batch,
+        with three 0.87 cm). Fixed lag: up to ``final_iterations`` cycles of
+        ``relinearize_skip`` updates (the smoother checks for relinearisation once
+        a cycle); its window's estimate is returned. A failed iteration keeps the
+        last estimate.
+        """
+        if self.lag_s > 0:
+            prev = self.isam.calculateEstimate()
             for _ in range(self.acfg.final_iterations):
                 try:
-                    self.isam.update()
+                    for _ in range(self.acfg.relinearize_skip):
+                        self.isam.update()
                 except RuntimeError as exc:  # keep the last estimate: it is the smoother's own
                     log.warning("iSAM2 final iteration failed (%s); keeping the last estimate", _one_line(exc, 100))
                     break
-            return self.current(self.st, n)
-        result = self.isam.calculateBestEstimate()  # full back-substitution, no wildfire threshold
-        err = self.graph_all.error(result)
+                cur = self.isam.calculateEstimate()
+                self.final_iterations_run += 1
+                if largest_change(prev, cur) < CONVERGED_M:
+                    return cur
+                prev = cur
+            return prev
+        result = prev = self.isam.calculateBestEstimate()  # full back-substitution, no wildfire threshold
+        err, worse = self.graph_all.error(result), 0
         for _ in range(self.acfg.final_iterations):
             try:
                 self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
@@ -365,14 +437,15 @@ class Isam2Tracker:
                 break
             cand = self.isam.calculateBestEstimate()
             e = self.graph_all.error(cand)
-            if not e < err:
+            self.final_iterations_run += 1
+            step = largest_change(prev, cand)
+            prev = cand
+            if e < err:
+                result, err, worse = cand, e, 0
+            else:
+                worse += 1
+            if step < CONVERGED_M or worse >= FINAL_PATIENCE:
                 break
-            result, err = cand, e
-        for _ in range(self.acfg.final_relinearizations):
-            # relinearise every factor at the estimate in a fresh iSAM2 and take one Gauss-Newton step
-            self.isam = gtsam.ISAM2(self.params)
-            self.isam.update(self.graph_all, result)
-            result = self.isam.calculateBestEstimate()
         return result
 
     def refit_noise(self) -> int:
@@ -383,8 +456,8 @@ class Isam2Tracker:
         the late-side kernel's weights (``[graph] late_robust_k``), and without
         odometry the motion within each round from the track; then the arrival
         factors of the rounds still in the solver are replaced by ones with that
-        model (one update) and iterated (``final_iterations``). Up to
-        ``1 + LATE_PASSES`` passes, as the batch. The latency links of the
+        model (one update) and iterated to convergence (:meth:`_converge`). Up to
+        :func:`refit_passes` passes, as the batch (:func:`refit_model`). The latency links of the
         rounds in the solver are removed and added again unchanged in the same
         update, so that iSAM2 may order every key freely (see below). With a
         fixed lag and rounds already marginalised (the smoother holds them only
@@ -395,11 +468,9 @@ class Isam2Tracker:
         """
         problem, n = self.problem, self.n_rounds
         passes = 0
-        for p in range(LATE_PASSES + 1):
+        for p in range(refit_passes(problem)):
             st = problem.state(self.current(self.st, n), n, self.st)
-            changed = problem.refit_noise(st, n) if p == 0 else False
-            changed = problem.fit_late_weights(st, n) or changed
-            if not (changed or (p == 0 and not problem.has_odometry)):
+            if not refit_model(problem, st, n, p):
                 break
             passes += 1
             est = self.isam.calculateEstimate()
@@ -455,8 +526,7 @@ class Isam2Tracker:
                     a += cnt
             if self._arrivals_prev is not None and self._arrivals_prev[0] in self._arrival_idx:
                 self._arrivals_prev = (self._arrivals_prev[0], *self._arrival_idx[self._arrivals_prev[0]])
-            for _ in range(self.acfg.final_iterations):
-                self.isam.update()
+            self._converge()
             log.info("iSAM2: noise model refitted, arrival factors of %d rounds replaced", len(live))
         return passes
 
@@ -481,7 +551,8 @@ class Isam2Tracker:
         problem = self.problem
         st = problem.state(cur, n, self.st)
         cur, _ = levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
-                                     lambda: problem.weak_priors(st, n, 10.0), "iSAM2 re-bootstrap")
+                                     lambda: problem.weak_priors(st, n, 10.0), "iSAM2 re-bootstrap",
+                                     converged_m=CONVERGED_M)
         self.st = self._merge(self.st, cur, n)
         frozen, self.frozen = self.frozen, 0
         self._start(self.graph_all, cur, lambda: problem.weak_priors(self.st, n, 10.0))
@@ -637,6 +708,30 @@ class Isam2Tracker:
             st.yaw_rad[i] = p.rotation().yaw()
         st.bias_m[i] = self.isam.calculateEstimateDouble(B(i))
 
+    def _read_new(self, st: State, i: int, v: gtsam.Values) -> None:
+        """Pose and emission offset of round ``i``, just added with the values ``v``, into ``st``.
+
+        The same estimate as :meth:`read_round` (to rounding), from the round's
+        marginals in the Bayes tree -- its cliques were just eliminated, at the
+        top -- and its linearisation point ``v``. Reading any estimate makes
+        iSAM2 back-substitute every clique changed since the last read, and
+        every clique holds the speakers, whose change stops nothing: the whole
+        window, 0.6 ms a round (iSAM2 does it anyway at each relinearisation
+        check, every ``relinearize_skip`` updates).
+        """
+        isam = self.isam if self.lag_s <= 0 else self.isam.getISAM2()
+        none = gtsam.VectorValues()
+        dx = isam.marginalFactor(X(i)).solve(none).at(X(i))
+        if self.problem.d == 2:
+            p = v.atPose2(X(i)).retract(dx)
+            st.position_m[i] = (p.x(), p.y())
+            st.yaw_rad[i] = p.theta()
+        else:
+            p = v.atPose3(X(i)).retract(dx)
+            st.position_m[i] = p.translation()
+            st.yaw_rad[i] = p.rotation().yaw()
+        st.bias_m[i] = v.atDouble(B(i)) + float(isam.marginalFactor(B(i)).solve(none).at(B(i))[0])
+
     def current(self, st: State, n: int) -> gtsam.Values:
         """The estimate of rounds [0, n) and the globals: the solver's, plus the frozen rounds from ``st``."""
         problem = self.problem
@@ -689,6 +784,7 @@ class Isam2Tracker:
                 "speaker_segments": self.segment + 1,
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
                 "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
+                "final_iterations": self.final_iterations_run,
                 **update_stats(self.update_ms),
                 "update_cpu_ms": update_stats(self.update_cpu_ms)["update_ms"],
                 "predict_ms_median": float(np.median(self.predict_ms)) if self.predict_ms else 0.0}
@@ -700,6 +796,31 @@ class Isam2Tracker:
         out.position_m[:n], out.yaw_rad[:n], out.bias_m[:n] = new.position_m, new.yaw_rad, new.bias_m
         out.speakers_m, out.latency_m = new.speakers_m, new.latency_m
         return out
+
+
+def refit_passes(problem: Problem) -> int:
+    """Most model refits after a solve (:func:`refit_model`): the noise, ``LATE_PASSES`` more late-side
+    fits, and without odometry first the within-round motion alone."""
+    return LATE_PASSES + 1 + (not problem.has_odometry)
+
+
+def refit_model(problem: Problem, st: State, n: int | None, p: int) -> bool:
+    """Pass ``p`` of the model refit at the solution ``st``, as the batch and the tracker do it; True when
+    the model changed (the caller then takes the within-round motion from ``st`` and solves again).
+
+    Per-speaker noise from the residuals (first fitting pass), the late-side
+    kernel's weights (every pass). Without odometry pass 0 only asks for the
+    within-round motion from the solved track: before it, a round's motion came
+    from the initial track (batch) or from the track as it was when the round
+    came in (iSAM2; up to 28 mm off on 2d-5spk-noodo), and noise fitted at two
+    solutions with differently stale motion differed between the solvers
+    (docs/backend.md, "Convergence").
+    """
+    q = p - (not problem.has_odometry)
+    if q < 0:
+        return True
+    changed = problem.refit_noise(st, n) if q == 0 else False
+    return problem.fit_late_weights(st, n) or changed
 
 
 def _value(v: gtsam.Values, key: int, d: int):

@@ -80,8 +80,12 @@ def interpolate_odometry(ds: Dataset, t_s: np.ndarray) -> tuple[np.ndarray, np.n
     odo = ds.odometry
     assert odo is not None
     pos = np.column_stack([np.interp(t_s, odo.t_s, odo.position_m[:, i]) for i in range(ds.dimension)])
-    yaw = np.zeros(len(t_s)) if odo.yaw_rad is None else np.interp(t_s, odo.t_s, np.unwrap(odo.yaw_rad))
-    return pos, yaw
+    if odo.yaw_rad is None:
+        return pos, np.zeros(len(t_s))
+    yaw = odo.yaw_rad
+    if len(yaw) > 1 and np.abs(np.diff(yaw)).max() >= np.pi:  # else unwrapping changes nothing (online windows)
+        yaw = np.unwrap(yaw)
+    return pos, np.interp(t_s, odo.t_s, yaw)
 
 
 #: odometry may start or end this much inside the span of the rounds (s) before it is refused
@@ -112,7 +116,12 @@ def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:
         raise SolverError(f"dataset '{ds.name}': no [emission] table, the round model needs period_s")
     c = ds.speed_of_sound_mps
     period, first = ds.emission.period_s, ds.emission.first_s or 0.0
-    k, round_idx = np.unique(arr.round, return_inverse=True)
+    step = np.diff(arr.round)
+    if (step >= 0).all():  # sorted by round, as arrivals are: np.unique's result without its sort
+        starts = np.concatenate([[True], step > 0])
+        k, round_idx = arr.round[starts], np.cumsum(starts) - 1
+    else:
+        k, round_idx = np.unique(arr.round, return_inverse=True)
     counts = np.bincount(round_idx, minlength=len(k))
     t_pose = np.bincount(round_idx, weights=arr.t_s, minlength=len(k)) / counts
     latency = np.array([s.latency_s or 0.0 for s in ds.speakers])
@@ -124,8 +133,9 @@ def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:
     odo_pos = odo_yaw = None
     if use_odometry and ds.odometry is not None:
         _check_coverage(ds, t_pose)
-        odo_pos, odo_yaw = interpolate_odometry(ds, t_pose)
-        p_arr, _ = interpolate_odometry(ds, arr.t_s)
+        # at the pose times and the arrival times in one pass (the heading unwrapped once)
+        pos, yaw = interpolate_odometry(ds, np.concatenate([t_pose, arr.t_s]))
+        odo_pos, odo_yaw, p_arr = pos[:len(k)], yaw[:len(k)], pos[len(k):]
         rot = rotation(odo_yaw[round_idx], d)
         offset = np.einsum("nji,nj->ni", rot, p_arr - odo_pos[round_idx])
     return Rounds(k=k, t_s=t_pose, round_idx=round_idx, speaker=arr.speaker.astype(np.int64), range_m=range_m,

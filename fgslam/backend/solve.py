@@ -17,9 +17,10 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from tqdm import tqdm
 
-from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
+from fgslam.backend.graph import GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, propagate
-from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window
+from fgslam.backend.isam2 import (CONVERGED_M, Isam2Config, Isam2Tracker, bootstrap_window, refit_model,
+                                  refit_passes)
 from fgslam.backend.measurements import build_rounds
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import SolverError
@@ -85,12 +86,14 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     """The batch solve of every round from ``values``: LM, then the noise refit and solve again.
 
     ``frame`` is the state whose first pose fixes the gauge (:meth:`Problem.frame_factors`).
-    After the first solve, each speaker's range sigma is refitted from the
-    residuals, the late-side kernel's weights are fitted
-    (:meth:`Problem.fit_late_weights`) and, without odometry, the motion within
-    each round is taken from the solved track (constant velocity); when that
-    changes the model, LM runs again; then up to ``LATE_PASSES`` more
-    reweightings, each with LM. Returns the final graph, the solution, it as a :class:`State`, and the LM info
+    After the first solve (:func:`~fgslam.backend.isam2.refit_model`), without
+    odometry the motion within each round is first taken from the solved track
+    (constant velocity) and LM runs again; then each speaker's range sigma is
+    refitted from the residuals and the late-side kernel's weights are fitted
+    (:meth:`Problem.fit_late_weights`); when that changes the model, LM runs
+    again (with the motion from the track); then up to ``LATE_PASSES`` more
+    reweightings, each with LM. Every LM call iterates to convergence
+    (``CONVERGED_M``). Returns the final graph, the solution, it as a :class:`State`, and the LM info
     (with ``build_s``, the time spent building graphs).
     """
     K = len(problem.rounds)
@@ -99,14 +102,13 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     graph.push_back(problem.frame_factors("map", frame))
     t_build = time.perf_counter() - tb
     result, info = levenberg_marquardt(graph, values, gcfg.max_iterations, gcfg.relative_tol,
-                                       lambda: problem.weak_priors(frame, K, 10.0), "batch solve", ordering)
+                                       lambda: problem.weak_priors(frame, K, 10.0), "batch solve", ordering,
+                                       CONVERGED_M)
     final = problem.state(result, K, frame)
-    for p in range(LATE_PASSES + 1):
-        # per-speaker noise from the residuals (first pass), the late-side kernel's weights, and without
-        # odometry the motion within each round from the solved track (constant velocity); then solve again
-        changed = problem.refit_noise(final) if p == 0 else False
-        changed = problem.fit_late_weights(final) or changed
-        if not (changed or (p == 0 and not problem.has_odometry)):
+    for p in range(refit_passes(problem)):
+        # without odometry first the motion within each round from the solved track (constant velocity); then
+        # per-speaker noise from the residuals (first fit), the late-side kernel's weights; then solve again
+        if not refit_model(problem, final, None, p):
             break
         problem.velocity_offsets(final, 0, K)
         tb = time.perf_counter()
@@ -114,7 +116,8 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         graph.push_back(problem.frame_factors("map", frame))
         t_build += time.perf_counter() - tb
         result, info2 = levenberg_marquardt(graph, result, gcfg.max_iterations, gcfg.relative_tol,
-                                            lambda: problem.weak_priors(final, K, 10.0), "batch solve", ordering)
+                                            lambda: problem.weak_priors(final, K, 10.0), "batch solve", ordering,
+                                            CONVERGED_M)
         info["iterations"] += info2["iterations"]
         info["error_final"] = info2["error_final"]
         final = problem.state(result, K, frame)

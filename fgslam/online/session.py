@@ -19,7 +19,8 @@ but fed one round at a time, with only the odometry recorded so far:
 5. at the end, the batch solve of :func:`~fgslam.backend.solve.solve_batch`
    (:func:`~fgslam.backend.solve.batch_refine`: LM, noise refit, LM) started from
    iSAM2's last estimate (``[online] final_polish``) gives the batch solution;
-   without it the result is iSAM2's own estimate.
+   without it the result is iSAM2's own estimate after its final refinement
+   (:meth:`~fgslam.backend.isam2.Isam2Tracker.finish`).
 
 The model decisions of :class:`~fgslam.backend.graph.Problem` (mapped
 speakers, reference speaker) are taken once, on the bootstrap window.
@@ -95,22 +96,66 @@ def concat_rounds(a: Rounds, b: Rounds) -> Rounds:
                   dimension=a.dimension, snr_db=cat(a.snr_db, b.snr_db))
 
 
+class Columns:
+    """Arrays that only grow at their end, with room to grow: appending costs the rows appended.
+
+    :meth:`append` returns a view of the rows so far; writes into it land in the
+    buffer (the backend writes sensor offsets in place).
+    """
+
+    def __init__(self) -> None:
+        self.buf: dict[str, np.ndarray] = {}
+        self.n: dict[str, int] = {}
+
+    def append(self, name: str, first: np.ndarray, more: np.ndarray) -> np.ndarray:
+        """``first`` (the array so far, taken over on the first call) followed by ``more``."""
+        if name not in self.buf:
+            self.buf[name], self.n[name] = np.array(first), len(first)
+        buf, n = self.buf[name], self.n[name]
+        if n + len(more) > len(buf):  # double the room: amortised, no copy of every row each round
+            grown = np.empty((max(2 * len(buf), n + len(more)),) + buf.shape[1:], buf.dtype)
+            grown[:n] = buf[:n]
+            self.buf[name] = buf = grown
+        buf[n:n + len(more)] = more
+        self.n[name] = n + len(more)
+        return buf[:n + len(more)]
+
+
 class GrowingProblem(Problem):
     """A :class:`Problem` whose rounds grow; the model decisions stay those of the first rounds."""
 
+    def __init__(self, ds: Dataset, rounds: Rounds, cfg: GraphConfig):
+        super().__init__(ds, rounds, cfg)
+        self._columns = Columns()
+
     def extend(self, more: Rounds) -> None:
         """Append later rounds (their arrivals of unmapped speakers are not used, as in the batch)."""
-        n_old = len(self.rounds.range_m)
-        self.rounds = concat_rounds(self.rounds, more)
-        # the new arrivals' SNR factors (those of the old ones are in their factors already)
-        self.arrival_scale = np.concatenate([self.arrival_scale, self._snr_scale()[n_old:]])
+        col, r = self._columns.append, self.rounds
+        n_old, K_old = len(r.range_m), len(r)
+        # the rounds, appended in place of concatenated copies: each round costs the same, however many before
+
+        def grow(name: str, x: np.ndarray | None) -> np.ndarray | None:
+            return None if x is None or getattr(r, name) is None else col(name, getattr(r, name), x)
+
+        self.rounds = Rounds(k=grow("k", more.k), t_s=grow("t_s", more.t_s),
+                             round_idx=grow("round_idx", more.round_idx + K_old),
+                             speaker=grow("speaker", more.speaker),
+                             range_m=grow("range_m", more.range_m), dt_s=grow("dt_s", more.dt_s),
+                             odo_position_m=grow("odo_position_m", more.odo_position_m),
+                             odo_yaw_rad=grow("odo_yaw_rad", more.odo_yaw_rad),
+                             sensor_offset_m=grow("sensor_offset_m", more.sensor_offset_m), n_speakers=r.n_speakers,
+                             dimension=r.dimension, snr_db=grow("snr_db", more.snr_db))
+        # the new arrivals' SNR factors (those of the old ones are in their factors already); without SNR
+        # weighting all 1, as _snr_scale gives, without its pass over every arrival so far
+        scale = self._snr_scale()[n_old:] if self.cfg.snr_weighting else np.ones(len(more.range_m))
+        self.arrival_scale = col("arrival_scale", self.arrival_scale, scale)
         # the new arrivals' marks and rounds' slices, appended: the old ones stay (``active`` is fixed), and
         # recomputing them all (a search over every round) made each round cost more than the one before
         mark = self.active[more.speaker]
-        self.mark = np.concatenate([self.mark, mark])
-        self.m_idx = np.concatenate([self.m_idx, n_old + np.nonzero(mark)[0]])
-        self.m_start = np.concatenate([self.m_start[:-1],
-                                       n_old + np.searchsorted(more.round_idx, np.arange(len(more) + 1))])
+        self.mark = col("mark", self.mark, mark)
+        self.m_idx = col("m_idx", self.m_idx, n_old + np.nonzero(mark)[0])
+        self.m_start = col("m_start", self.m_start,
+                           n_old + np.searchsorted(more.round_idx, np.arange(1, len(more) + 1)))
 
 
 class OnlineSession:
@@ -268,7 +313,7 @@ class OnlineSession:
                 for j in np.nonzero(self.problem.active)[0]}
 
     def estimate(self) -> Estimate:
-        """The estimate of every round so far (final iSAM2 iterations, then marginal speaker sigmas).
+        """The estimate of every round so far: the final batch polish (or iSAM2's final refinement), marginals.
 
         Before the bootstrap window is complete, bootstraps on what was received.
 
@@ -281,7 +326,12 @@ class OnlineSession:
             self.bootstrap(float("inf"))
         problem, tracker = self.problem, self.tracker
         K = len(problem.rounds)
-        result = tracker.finish()
+        # with the final polish, the batch solve is the final refinement: iSAM2's own (Isam2Tracker.finish: noise
+        # refit, batch re-solves) would be replaced by it, and would leave it a refitted noise model to start
+        # from instead of the bootstrap window's, where solve_batch starts; the refitted model depends on the
+        # solution it is fitted at, so the polish then ended in another optimum (up to 1.2 cm from the batch's,
+        # 1.4 mm in the median on the 10-minute replay, against 9.7 / 0.06 mm) and took 8 s longer
+        result = tracker.current(tracker.st, tracker.n_rounds) if self.final_polish else tracker.finish()
         isam2 = problem.state(result, K, tracker.st)
         polish: dict = {}
         final = isam2

@@ -1,0 +1,125 @@
+"""The online estimator's per-round shortcuts give what the general code gives (synthetic arrivals, known truth).
+
+Tolerances (physical units):
+
+* the pose read from the new round's marginals (:meth:`Isam2Tracker._read_new`)
+  equals iSAM2's own estimate of it within ``READ_M`` = 1 um (the same numbers
+  computed another way: rounding only, measured 10 nm);
+* the one-round prediction (:func:`predict_round`) is that of
+  :func:`propagate` with one-round blocks within ``PREDICT_M`` = 1 mm (its
+  annealing starts later; a millimetre is below iSAM2's relinearisation threshold),
+  and, in the median, within ``PREDICT_ESTIMATE_M`` = 3 cm of iSAM2's estimate of
+  that round (one round's four ranges against the whole graph; measured 0.5-1.7 cm);
+* the rounds of a :class:`GrowingProblem` fed one round at a time equal those
+  built in one go, exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import B, X
+
+from fgslam.backend.graph import GraphConfig
+from fgslam.backend.init import InitConfig, predict_round, propagate
+from fgslam.backend.isam2 import Isam2Config
+from fgslam.backend.measurements import build_rounds
+from fgslam.backend.synthetic import SyntheticConfig, make_dataset
+from fgslam.online.session import GrowingProblem, OnlineSession, concat_rounds
+from fgslam.online.source import OdometryStream
+from fgslam.tools.dataset import Arrivals, replace
+from frontend.stream import Arrival
+
+READ_M = 1e-6
+PREDICT_M = 1e-3
+PREDICT_ESTIMATE_M = 0.03
+
+
+def _dataset(dimension: int, odometry: bool, seed: int = 3):
+    cfg = SyntheticConfig(seed=seed, dimension=dimension, duration_s=25.0, known_speakers=4 if not odometry else 2)
+    ds, truth = make_dataset(cfg)
+    return (ds if odometry else replace(ds, odometry=None)), truth
+
+
+def _groups(ds):
+    arr = ds.arrivals
+    bounds = np.searchsorted(arr.round, np.unique(arr.round))
+    for a, b in zip(bounds, list(bounds[1:]) + [len(arr)]):
+        yield ([Arrival(int(arr.round[m]), int(arr.speaker[m]), float(arr.t_s[m]), 20.0, 1.0, 0.0)
+                for m in range(a, b)], float(arr.t_s[a:b].max()) + 0.02)
+
+
+def _session(ds, lag_s: float = 30.0):
+    sections = {"graph": GraphConfig(), "init": InitConfig(window_rounds=60),
+                "isam2": Isam2Config(lag_s=lag_s, progress=False)}
+    return OnlineSession(ds, sections, OdometryStream(ds.odometry) if ds.odometry is not None else None)
+
+
+@pytest.mark.parametrize("dimension, odometry, lag_s", [(2, True, 30.0), (2, True, 0.0), (3, True, 30.0),
+                                                        (2, False, 30.0)])
+def test_new_pose_read_from_its_marginals_is_isam2s_estimate(dimension, odometry, lag_s):
+    ds, _ = _dataset(dimension, odometry)
+    session = _session(ds, lag_s)
+    checked = 0
+    for group, now_s in _groups(ds):
+        tracking = session.tracking
+        pose = session.add_round(group, now_s)
+        if not tracking or pose is None:
+            continue
+        tracker, i = session.tracker, len(session.problem.rounds) - 1
+        key = tracker._rekey.get(X(i), X(i))
+        p = (tracker.isam.calculateEstimatePose2(key) if dimension == 2 else tracker.isam.calculateEstimatePose3(key))
+        want = np.array([p.x(), p.y()]) if dimension == 2 else np.asarray(p.translation())
+        assert np.abs(pose.position_m - want).max() < READ_M
+        assert abs(tracker.st.bias_m[i] - tracker.isam.calculateEstimateDouble(B(i))) < READ_M
+        checked += 1
+    assert checked > 100
+
+
+@pytest.mark.parametrize("dimension, odometry", [(2, True), (3, True), (2, False)])
+def test_one_round_prediction_is_propagates(dimension, odometry):
+    ds, _ = _dataset(dimension, odometry)
+    session = _session(ds)
+    groups = list(_groups(ds))
+    for group, now_s in groups[:80]:
+        session.add_round(group, now_s)
+    problem, st0 = session.problem, session.tracker.st
+    dist = []
+    for i in range(20, len(problem.rounds)):  # each round predicted from the estimate of the one before
+        st = st0.copy()
+        want = propagate(problem, st, i, InitConfig(block_rounds=1), i + 1)
+        predict_round(problem, st, i)
+        assert np.abs(st.position_m[i] - want.position_m[i]).max() < PREDICT_M
+        assert abs(st.bias_m[i] - want.bias_m[i]) < PREDICT_M
+        assert abs(st.yaw_rad[i] - want.yaw_rad[i]) < 1e-9
+        # and near iSAM2's estimate of the round (the solved graph: ranges, odometry, clock)
+        dist.append(float(np.linalg.norm(st.position_m[i] - st0.position_m[i])))
+    assert np.median(dist) < PREDICT_ESTIMATE_M
+
+
+def test_growing_problem_rounds_equal_the_rounds_built_at_once():
+    ds, _ = _dataset(2, True)
+    arr = ds.arrivals
+    cut = np.searchsorted(arr.round, np.unique(arr.round))
+
+    def one(a: int, b: int):
+        return build_rounds(replace(ds, arrivals=Arrivals(arr.round[a:b], arr.speaker[a:b], arr.t_s[a:b])))
+
+    ends = list(cut[1:]) + [len(arr)]
+    first = one(0, ends[29])
+    problem = GrowingProblem(ds, first, GraphConfig())
+    ref = first
+    for a, b in zip(cut[30:], ends[30:]):
+        more = one(a, b)
+        problem.extend(more)
+        ref = concat_rounds(ref, more)
+    got = problem.rounds
+    for name in ("k", "t_s", "round_idx", "speaker", "range_m", "dt_s", "odo_position_m", "odo_yaw_rad",
+                 "sensor_offset_m"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+    whole = GrowingProblem(ds, ref, GraphConfig())
+    for name in ("mark", "m_idx", "m_start", "arrival_scale"):
+        np.testing.assert_array_equal(getattr(problem, name), getattr(whole, name), err_msg=name)
+    # the backend writes sensor offsets in place: the writes must reach the rounds it reads later
+    got.sensor_offset_m[-1] = 1.25
+    assert problem.rounds.sensor_offset_m[-1, 0] == 1.25
