@@ -55,8 +55,10 @@ def _session(ds, lag_s: float = 30.0):
     return OnlineSession(ds, sections, OdometryStream(ds.odometry) if ds.odometry is not None else None)
 
 
+# the 25 s recordings are shorter than the default 30 s lag: the 1 s lags marginalise rounds as they go
 @pytest.mark.parametrize("dimension, odometry, lag_s", [(2, True, 30.0), (2, True, 0.0), (3, True, 30.0),
-                                                        (2, False, 30.0)])
+                                                        (2, False, 30.0), (2, True, 1.0), (3, True, 0.0),
+                                                        (2, False, 1.0)])
 def test_new_pose_read_from_its_marginals_is_isam2s_estimate(dimension, odometry, lag_s):
     ds, _ = _dataset(dimension, odometry)
     session = _session(ds, lag_s)
@@ -120,6 +122,11 @@ def test_growing_problem_rounds_equal_the_rounds_built_at_once():
     whole = GrowingProblem(ds, ref, GraphConfig())
     for name in ("mark", "m_idx", "m_start", "arrival_scale"):
         np.testing.assert_array_equal(getattr(problem, name), getattr(whole, name), err_msg=name)
-    # the backend writes sensor offsets in place: the writes must reach the rounds it reads later
-    got.sensor_offset_m[-1] = 1.25
-    assert problem.rounds.sensor_offset_m[-1, 0] == 1.25
+    # the backend writes sensor offsets in place (into problem.rounds): the writes must survive the buffers
+    # growing (reallocated when full) as more rounds come
+    problem.rounds.sensor_offset_m[-1] = 1.25
+    marked = len(problem.rounds.range_m) - 1
+    for _ in range(3 * len(ends)):  # enough rounds to double every buffer at least once more
+        problem.extend(one(cut[-1], ends[-1]))
+    assert problem.rounds.sensor_offset_m[marked, 0] == 1.25
+    assert len(problem.rounds.range_m) > 2 * len(ref.range_m)

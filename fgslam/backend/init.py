@@ -619,19 +619,60 @@ def propagate_back(problem: Problem, st: State, n0: int, icfg: InitConfig) -> St
 
 def _localize_block(problem: Problem, st: State, idx: np.ndarray, last: int) -> None:
     """Rounds ``idx`` of ``st`` predicted from round ``last`` (before or after them) and localised."""
-    r, d = problem.rounds, problem.d
-    cfg = problem.cfg
-    huber = 3 * cfg.range_sigma_m
-    lat = st.latency_m
+    r, d, cfg = problem.rounds, problem.d, problem.cfg
+    x_pred, sig_x, b_pred, sig_b = _predict(problem, st, idx, last)
+    # the used arrivals of rounds idx[0]..idx[-1]: a slice of the round-sorted arrivals, not a scan of all
+    lo, hi = problem.m_start[idx[0]], problem.m_start[idx[-1] + 1]
+    m = lo + np.nonzero(problem.mark[lo:hi])[0]
+    rot = rotation(st.yaw_rad[r.round_idx[m]], d)
+    off = np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
+    x, b, _ = localize(off, r.round_idx[m] - idx[0], r.range_m[m] - st.latency_m[r.speaker[m]],
+                       st.speakers_m[r.speaker[m]], x_pred, b_pred, sig_x, sig_b, 3 * cfg.range_sigma_m,
+                       cfg.range_sigma_m)
+    _align_heading(problem, st, idx, last, x)
+    st.position_m[idx], st.bias_m[idx] = x, b
+
+
+def predict_round(problem: Problem, st: State, i: int) -> None:
+    """Round ``i`` of ``st`` (:class:`State`, rounds ``0..i`` long) predicted from round ``i - 1`` and localised, in place.
+
+    The one-round block of :func:`propagate` -- the same prediction and priors
+    (:func:`_predict`) and heading (:func:`_align_heading`) -- with the round's
+    robust Gauss-Newton written for one round (:func:`_localize_one`): the online
+    tracker predicts every new round, and :func:`localize`'s array machinery cost
+    it more than the iSAM2 update (0.57 ms a round against 0.5 ms; this: 0.19 ms,
+    docs/online.md). Writes ``st.position_m[i]`` (d,) m, ``st.yaw_rad[i]`` rad and
+    ``st.bias_m[i]`` m.
+    """
+    r, d, cfg = problem.rounds, problem.d, problem.cfg
+    idx = np.array([i])
+    x_pred, sig_x, b_pred, sig_b = _predict(problem, st, idx, i - 1)
+    # the round's used arrivals, microphone offsets in the map frame
+    lo, hi = problem.m_start[i], problem.m_start[i + 1]
+    m = lo + np.nonzero(problem.mark[lo:hi])[0]
+    j = r.speaker[m]
+    off = r.sensor_offset_m[m] @ _rot(st.yaw_rad[i], d).T
+    x, b = _localize_one(off, r.range_m[m] - st.latency_m[j], st.speakers_m[j], x_pred[0], float(b_pred[0]),
+                         float(sig_x[0]), float(sig_b[0]), 3 * cfg.range_sigma_m, cfg.range_sigma_m)
+    _align_heading(problem, st, idx, i - 1, x[None, :])
+    st.position_m[i], st.bias_m[i] = x, b
+
+
+def _predict(problem: Problem, st: State, idx: np.ndarray, last: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Prediction of rounds ``idx`` (n,) from round ``last`` (before or after them); sets their headings.
+
+    Returns position (n, d) m and its prior sigma (n,) m, emission offset (n,) m
+    and its prior sigma (n,) m.
+    """
+    r, d, cfg = problem.rounds, problem.d, problem.cfg
     back = last > idx[-1]  # predicting backwards in time: the history lies after ``last``
     # predict positions: odometry increments from the last estimate, or constant velocity
     if problem.has_odometry:
-        rot_o = rotation(np.array([r.odo_yaw_rad[last]]), d)[0]
-        body = (r.odo_position_m[idx] - r.odo_position_m[last]) @ rot_o
-        rot_e = rotation(np.array([st.yaw_rad[last]]), d)[0]
-        x_pred = st.position_m[last] + body @ rot_e.T
+        body = (r.odo_position_m[idx] - r.odo_position_m[last]) @ _rot(r.odo_yaw_rad[last], d)
+        x_pred = st.position_m[last] + body @ _rot(st.yaw_rad[last], d).T
         st.yaw_rad[idx] = st.yaw_rad[last] + r.odo_yaw_rad[idx] - r.odo_yaw_rad[last]
-        path = np.linalg.norm(body, axis=1)
+        path = np.sqrt(np.einsum("ij,ij->i", body, body))
         sig_x = 0.05 + problem.odo_sigma_per_m * path + 0.5 * problem.odo_sigma_yaw_per_m * path ** 2
     else:
         j0 = min(len(r) - 1, last + 5) if back else max(0, last - 5)
@@ -641,91 +682,34 @@ def _localize_block(problem: Problem, st: State, idx: np.ndarray, last: int) -> 
         x_pred = st.position_m[last] + dt[:, None] * v
         st.yaw_rad[idx] = st.yaw_rad[last]
         sig_x = 0.1 + cfg.motion_sigma_mps * np.abs(dt)
-    # predict offsets: line through the recent offsets (stable clock), or free
+    # predict offsets: least-squares line through the last 31 offsets (stable clock), or free
     if problem.clock == "stable":
-        h = np.arange(last, min(len(r), last + 31)) if back else np.arange(max(0, last - 30), last + 1)
-        kk = r.k[h].astype(float)
-        coef = np.polyfit(kk, st.bias_m[h], 1) if len(h) >= 2 else np.array([0.0, st.bias_m[last]])
-        b_pred = np.polyval(coef, r.k[idx].astype(float))
-        sig_b = 0.03 + 0.001 * np.abs(r.k[idx] - r.k[last])  # loose: the arrivals fix b, the line only guides
-    else:
-        b_pred = np.full(len(idx), st.bias_m[last])
-        sig_b = np.full(len(idx), 1e3)
-    # the used arrivals of rounds idx[0]..idx[-1]: a slice of the round-sorted arrivals, not a scan of all
-    lo, hi = problem.m_start[idx[0]], problem.m_start[idx[-1] + 1]
-    m = lo + np.nonzero(problem.mark[lo:hi])[0]
-    mi = r.round_idx[m] - idx[0]
-    rot = rotation(st.yaw_rad[r.round_idx[m]], d)
-    off = np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
-    sig_b = np.asarray(sig_b, float)
-    x, b, _ = localize(off, mi, r.range_m[m] - lat[r.speaker[m]], st.speakers_m[r.speaker[m]], x_pred,
-                       b_pred, sig_x, sig_b, huber, cfg.range_sigma_m)
-    if problem.has_odometry:
-        # heading: the rotation that maps this block's odometry path onto the localised one (the
-        # odometry heading drifts, and ranges to point speakers do not observe yaw directly)
-        src = np.vstack([r.odo_position_m[last], r.odo_position_m[idx]])
-        dst = np.vstack([st.position_m[last], x])
-        if np.linalg.norm(np.diff(src[:, :2], axis=0), axis=1).sum() > 0.3:
-            theta, _ = align_yaw(src, dst)
-            st.yaw_rad[idx] = r.odo_yaw_rad[idx] + theta
-    st.position_m[idx], st.bias_m[idx] = x, b
-
-
-def predict_round(problem: Problem, st: State, i: int) -> None:
-    """Round ``i`` of ``st`` predicted from round ``i - 1`` and localised, in place.
-
-    The one-round block of :func:`propagate` -- the same prediction, priors and
-    damped robust Gauss-Newton as :func:`_localize_block` and :func:`localize`
-    (:func:`_localize_one`) -- written for a single round: the online tracker
-    predicts every new round, and the block code's array machinery cost it more
-    than the iSAM2 update (0.57 ms a round against 0.5 ms; this: 0.19 ms,
-    docs/online.md).
-    """
-    r, d, cfg = problem.rounds, problem.d, problem.cfg
-    last = i - 1
-    # predict the position: odometry increment from the last estimate, or constant velocity
-    if problem.has_odometry:
-        body = _rot(r.odo_yaw_rad[last], d).T @ (r.odo_position_m[i] - r.odo_position_m[last])
-        x_pred = st.position_m[last] + _rot(st.yaw_rad[last], d) @ body
-        st.yaw_rad[i] = st.yaw_rad[last] + r.odo_yaw_rad[i] - r.odo_yaw_rad[last]
-        path = float(np.sqrt(body @ body))
-        sig_x = 0.05 + problem.odo_sigma_per_m * path + 0.5 * problem.odo_sigma_yaw_per_m * path ** 2
-    else:
-        j0 = max(0, last - 5)
-        dt_hist = r.t_s[last] - r.t_s[j0]
-        v = (st.position_m[last] - st.position_m[j0]) / dt_hist if dt_hist != 0 else np.zeros(d)
-        dt = r.t_s[i] - r.t_s[last]
-        x_pred = st.position_m[last] + dt * v
-        st.yaw_rad[i] = st.yaw_rad[last]
-        sig_x = 0.1 + cfg.motion_sigma_mps * abs(dt)
-    # predict the offset: least-squares line through the last 31 offsets (stable clock), or free
-    if problem.clock == "stable":
-        h0 = max(0, last - 30)
-        kk, bb = r.k[h0:last + 1].astype(float), st.bias_m[h0:last + 1]
+        h = slice(last, min(len(r), last + 31)) if back else slice(max(0, last - 30), last + 1)
+        kk, bb = r.k[h].astype(float), st.bias_m[h]
         if len(kk) >= 2:
             k_mean = kk.sum() / len(kk)
             kc = kk - k_mean
-            b_pred = bb.sum() / len(bb) + (kc @ bb) / (kc @ kc) * (r.k[i] - k_mean)
+            b_pred = bb.sum() / len(bb) + (kc @ bb) / (kc @ kc) * (r.k[idx] - k_mean)
         else:
-            b_pred = st.bias_m[last]
-        sig_b = 0.03 + 0.001 * abs(r.k[i] - r.k[last])
+            b_pred = np.full(len(idx), st.bias_m[last])
+        sig_b = 0.03 + 0.001 * np.abs(r.k[idx] - r.k[last])  # loose: the arrivals fix b, the line only guides
     else:
-        b_pred, sig_b = st.bias_m[last], 1e3
-    # the round's used arrivals, microphone offsets in the map frame
-    lo, hi = problem.m_start[i], problem.m_start[i + 1]
-    m = lo + np.nonzero(problem.mark[lo:hi])[0]
-    j = r.speaker[m]
-    off = r.sensor_offset_m[m] @ _rot(st.yaw_rad[i], d).T
-    x, b = _localize_one(off, r.range_m[m] - st.latency_m[j], st.speakers_m[j], x_pred, float(b_pred),
-                         float(sig_x), float(sig_b), 3 * cfg.range_sigma_m, cfg.range_sigma_m)
-    if problem.has_odometry:
-        # heading: as _localize_block, from the odometry path onto the localised one when it is long enough
-        step_xy = r.odo_position_m[i, :2] - r.odo_position_m[last, :2]
-        if step_xy @ step_xy > 0.3 ** 2:
-            theta, _ = align_yaw(np.vstack([r.odo_position_m[last], r.odo_position_m[i]]),
-                                 np.vstack([st.position_m[last], x]))
-            st.yaw_rad[i] = r.odo_yaw_rad[i] + theta
-    st.position_m[i], st.bias_m[i] = x, b
+        b_pred, sig_b = np.full(len(idx), st.bias_m[last]), np.full(len(idx), 1e3)
+    return x_pred, np.asarray(sig_x, float), np.asarray(b_pred, float), np.asarray(sig_b, float)
+
+
+def _align_heading(problem: Problem, st: State, idx: np.ndarray, last: int, x_m: np.ndarray) -> None:
+    """With odometry: headings of rounds ``idx`` from the rotation that maps their odometry path onto the
+    localised positions ``x_m`` (n, d) (the odometry heading drifts, and ranges to point speakers do not observe
+    yaw directly); only over a path of 0.3 m or more."""
+    if not problem.has_odometry:
+        return
+    r = problem.rounds
+    src = np.vstack([r.odo_position_m[last], r.odo_position_m[idx]])
+    step = np.diff(src[:, :2], axis=0)
+    if np.sqrt(np.einsum("ij,ij->i", step, step)).sum() > 0.3:
+        theta, _ = align_yaw(src, np.vstack([st.position_m[last], x_m]))
+        st.yaw_rad[idx] = r.odo_yaw_rad[idx] + theta
 
 
 def _rot(yaw_rad: float, d: int) -> np.ndarray:

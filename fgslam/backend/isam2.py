@@ -209,7 +209,9 @@ class Isam2Tracker:
         self.predict_ms: list[float] = []
         self.rebootstraps = 0
         self.final_resolves = 0  # fixed lag: batch re-solves at finish (:meth:`_relinearize_stale`)
-        self.refit_passes = 0  # noise refits at finish that changed the model (:meth:`refit_noise`)
+        #: model refits at finish that changed the model (:meth:`refit_noise`; without odometry the first,
+        #: the within-round motion from the track, always counts)
+        self.refit_passes = 0
         self.final_iterations_run = 0  # iterations (fixed lag: cycles) run by :meth:`finish`
         self.frozen = 0  # rounds [0, frozen) read for the last time (marginalised, or about to be)
         #: speaker segments (full iSAM2 only): segment c > 0 holds L(c*J + j) and D(c*J + j) for L(j), D(j)
@@ -324,8 +326,11 @@ class Isam2Tracker:
         """:func:`grow` of the latest estimate to ``n`` rounds, a new state, without copying every round.
 
         Its round arrays are the first ``n`` rows of buffers with room (doubled
-        when full), shared with the latest estimate's (only new rows are written
-        before it becomes the latest); :func:`grow` copied them all, every round.
+        when full), shared with the latest estimate's; :func:`grow` copied them
+        all, every round. So ``self.st`` is live: the next :meth:`add_round`
+        writes its new row and, with a fixed lag, the rows of rounds leaving the
+        window (their last estimate) into the arrays an earlier ``self.st``
+        shares; copy a state to keep it.
         """
         st, room = self.st, self._room
         k = len(st.bias_m)
@@ -721,7 +726,12 @@ class Isam2Tracker:
         """
         isam = self.isam if self.lag_s <= 0 else self.isam.getISAM2()
         none = gtsam.VectorValues()
-        dx = isam.marginalFactor(X(i)).solve(none).at(X(i))
+        try:
+            dx = isam.marginalFactor(X(i)).solve(none).at(X(i))
+            db = float(isam.marginalFactor(B(i)).solve(none).at(B(i))[0])
+        except RuntimeError:  # a clique marginal that does not eliminate: iSAM2's own estimate
+            self.read_round(st, i)
+            return
         if self.problem.d == 2:
             p = v.atPose2(X(i)).retract(dx)
             st.position_m[i] = (p.x(), p.y())
@@ -730,7 +740,7 @@ class Isam2Tracker:
             p = v.atPose3(X(i)).retract(dx)
             st.position_m[i] = p.translation()
             st.yaw_rad[i] = p.rotation().yaw()
-        st.bias_m[i] = v.atDouble(B(i)) + float(isam.marginalFactor(B(i)).solve(none).at(B(i))[0])
+        st.bias_m[i] = v.atDouble(B(i)) + db
 
     def current(self, st: State, n: int) -> gtsam.Values:
         """The estimate of rounds [0, n) and the globals: the solver's, plus the frozen rounds from ``st``."""
@@ -799,14 +809,16 @@ class Isam2Tracker:
 
 
 def refit_passes(problem: Problem) -> int:
-    """Most model refits after a solve (:func:`refit_model`): the noise, ``LATE_PASSES`` more late-side
-    fits, and without odometry first the within-round motion alone."""
+    """Most model refits after a solve (:func:`refit_model`, passes ``0 .. n - 1``).
+
+    The noise and ``LATE_PASSES`` more late-side fits, and without odometry first
+    the within-round motion alone.
+    """
     return LATE_PASSES + 1 + (not problem.has_odometry)
 
 
 def refit_model(problem: Problem, st: State, n: int | None, p: int) -> bool:
-    """Pass ``p`` of the model refit at the solution ``st``, as the batch and the tracker do it; True when
-    the model changed (the caller then takes the within-round motion from ``st`` and solves again).
+    """Pass ``p`` of the model refit at the solution ``st``, as the batch and the tracker do it.
 
     Per-speaker noise from the residuals (first fitting pass), the late-side
     kernel's weights (every pass). Without odometry pass 0 only asks for the
@@ -815,6 +827,21 @@ def refit_model(problem: Problem, st: State, n: int | None, p: int) -> bool:
     came in (iSAM2; up to 28 mm off on 2d-5spk-noodo), and noise fitted at two
     solutions with differently stale motion differed between the solvers
     (docs/backend.md, "Convergence").
+
+    Parameters
+    ----------
+    problem : Problem
+        Its noise model (per-speaker sigmas, late-side weights) is changed in place.
+    st : State
+        The solution of rounds ``[0, n)`` (``n = None``: every round).
+    p : int
+        The pass, ``0 .. refit_passes(problem) - 1``.
+
+    Returns
+    -------
+    bool
+        True when the model changed: the caller then takes the within-round
+        motion from ``st`` and solves again.
     """
     q = p - (not problem.has_odometry)
     if q < 0:

@@ -91,10 +91,14 @@ def _iterate(opt: gtsam.LevenbergMarquardtOptimizer, values: gtsam.Values, max_i
         if not opt.error() < err:
             break
         # the ratio from the last three steps: on a winding path one ratio can be small by chance
-        ratios = [b / a for a, b in zip(steps[-4:-1], steps[-3:]) if a > 0]
+        last = steps[-4:]
+        ratios = [b / a for a, b in zip(last, last[1:]) if a > 0]
         q = min(max(ratios, default=1.0), STEP_RATIO_MAX)
         if len(ratios) >= 2 and steps[-1] < converged_m and steps[-1] * q / (1 - q) < converged_m:
             break
+    else:
+        log.info("LM: %d iterations without converging to %g (last step %.2g)", max_iterations, converged_m,
+                 steps[-1] if steps else 0.0)
     return opt.values()
 
 

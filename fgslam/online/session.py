@@ -108,7 +108,12 @@ class Columns:
         self.n: dict[str, int] = {}
 
     def append(self, name: str, first: np.ndarray, more: np.ndarray) -> np.ndarray:
-        """``first`` (the array so far, taken over on the first call) followed by ``more``."""
+        """``first`` (the array so far, (N, ...), taken over on the first call) followed by ``more`` (M, ...).
+
+        Returns a view of the (N + M, ...) rows in the buffer. A view taken before
+        a later call that reallocates stays on the old buffer: writes into it
+        are lost, so keep only the latest.
+        """
         if name not in self.buf:
             self.buf[name], self.n[name] = np.array(first), len(first)
         buf, n = self.buf[name], self.n[name]
