@@ -20,29 +20,32 @@ Conventions
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 
 import numba
 import numpy as np
 
+log = logging.getLogger(__name__)
+
 
 def _settle_cache_dir() -> None:
-    """Point numba's on-disk cache at a writable place when the package directory is not writable.
+    """Point numba's on-disk cache at a writable place when its own places are not writable.
 
-    numba caches next to the module (``frontend/__pycache__``) and falls back to a
-    user cache dir (``~/.cache/numba``; ``$NUMBA_CACHE_DIR`` overrides both). Where
-    neither is writable (a read-only install without a writable home) numba fails on
-    import; a private folder in the temporary directory is used instead (this user's
-    own, not writable by others: cached code is executed).
+    numba caches next to the module (``frontend/__pycache__``), else in the user
+    cache dir (``$XDG_CACHE_HOME/numba`` or ``~/.cache/numba``; ``$NUMBA_CACHE_DIR``
+    overrides both). Where neither is writable (a read-only install without a
+    writable home) a private folder in the temporary directory is used: this
+    user's own, not writable by others (cached code is executed). Where that
+    cannot be had either, :func:`_jit` compiles without a cache.
     """
     if numba.config.CACHE_DIR:
         return
     here = os.path.join(os.path.dirname(os.path.abspath(__file__)), "__pycache__")
-    user = os.path.join(os.path.expanduser("~"), ".cache")
-    for d in (here, user):
-        if os.access(d if os.path.isdir(d) else os.path.dirname(d), os.W_OK):
-            return
+    user = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "numba")
+    if any(_writable(d) for d in (here, user)):
+        return
     if not hasattr(os, "getuid"):  # (Windows: the temporary directory is the user's own)
         numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), "fgslam-numba")
         return
@@ -50,15 +53,32 @@ def _settle_cache_dir() -> None:
     try:
         os.makedirs(path, mode=0o700, exist_ok=True)
         st = os.lstat(path)
-        private = st.st_uid == os.getuid() and os.path.isdir(path) and not os.path.islink(path) \
-            and not st.st_mode & 0o022
+        if st.st_uid == os.getuid() and os.path.isdir(path) and not os.path.islink(path) and not st.st_mode & 0o022:
+            numba.config.CACHE_DIR = path
     except OSError:
-        private = False
-    numba.config.CACHE_DIR = path if private else tempfile.mkdtemp(prefix="fgslam-numba-")
+        pass
+
+
+def _writable(path: str) -> bool:
+    """``path`` is, or could be created as, a writable folder (its nearest existing ancestor is writable)."""
+    while not os.path.exists(path):
+        parent = os.path.dirname(path)
+        if parent == path:
+            return False
+        path = parent
+    return os.path.isdir(path) and os.access(path, os.W_OK | os.X_OK)
+
+
+def _jit(f):
+    """``numba.njit`` with numpy semantics (inf/nan, no raise), cached on disk where a cache can be written."""
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(f)
+    except RuntimeError as exc:  # "cannot cache function ...: no locator available": compile every run instead
+        log.warning("numba cache unavailable (%s); the frontend's kernels compile on every run", exc)
+        return numba.njit(nogil=True, error_model="numpy")(f)
 
 
 _settle_cache_dir()  # (read by numba when each kernel below is decorated)
-_jit = numba.njit(cache=True, nogil=True, error_model="numpy")  # (numpy semantics: inf/nan, no raise)
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -122,14 +142,11 @@ def parabola_offset(a2, b2, c2, table_v, table_t):
 
 
 @_jit
-def _tab_fit(tab, dtab, j, k, f):
-    """Linear interpolation at table position ``k + f`` (``0 <= f < 1``); 0 at or past the table's ends.
-
-    ``dtab[j, k] = tab[j, k + 1] - tab[j, k]``.
-    """
+def _tab_fit(tab, j, k, f):
+    """Linear interpolation in ``tab[j]`` at table position ``k + f`` (``0 <= f < 1``); 0 at or past its ends."""
     if k <= -1 or k >= tab.shape[1] - 1:
         return 0j
-    return tab[j, k] + f * dtab[j, k]
+    return tab[j, k] + f * (tab[j, k + 1] - tab[j, k])
 
 
 @_jit
@@ -360,7 +377,7 @@ def band_to_baseband(spec, src, dst, h, kc, start, nfft, n_dec):
 
 
 @_jit
-def crosstalk_bound(env, leak, half_width):
+def crosstalk_bound(env, leak, half_width, lo, hi):
     """Cross-talk power bound per speaker and lag: the other speakers' local envelope maximum times their leakage.
 
     Parameters
@@ -371,6 +388,8 @@ def crosstalk_bound(env, leak, half_width):
         ``leak[i, j]``: power ratio of chirp i's peak in filter j (with margin; 0 on the diagonal).
     half_width : int
         The local maximum is over lags ``m - half_width .. m + half_width`` (inside ``[0, L)``).
+    lo, hi : ndarray, (S,) int64
+        Speaker ``j``'s bound is computed on the lags ``[lo[j], hi[j])`` only (0 elsewhere).
 
     Returns
     -------
@@ -378,12 +397,13 @@ def crosstalk_bound(env, leak, half_width):
         ``max_i leak[i, j] * max_{|d| <= half_width} env[i, m + d]``.
     """
     n_spk, n = env.shape
+    m0, m1 = max(lo.min(), 0), min(hi.max(), n)
     near = np.empty(n)
     bound = np.zeros((n_spk, n))
     queue = np.empty(n, dtype=np.int64)  # sliding-window maximum: indices of decreasing values
     for i in range(n_spk):
-        head, tail, nxt = 0, 0, 0
-        for m in range(n):
+        head, tail, nxt = 0, 0, max(m0 - half_width, 0)
+        for m in range(m0, m1):
             while nxt < n and nxt <= m + half_width:
                 while tail > head and env[i, queue[tail - 1]] <= env[i, nxt]:
                     tail -= 1
@@ -394,7 +414,9 @@ def crosstalk_bound(env, leak, half_width):
                 head += 1
             near[m] = env[i, queue[head]]
         for j in range(n_spk):
-            for m in range(n):
+            if leak[i, j] == 0:
+                continue  # (0 adds nothing)
+            for m in range(max(lo[j], 0), min(hi[j], n)):
                 v = leak[i, j] * near[m]
                 if v > bound[j, m]:
                     bound[j, m] = v
@@ -403,7 +425,7 @@ def crosstalk_bound(env, leak, half_width):
 
 # ---------------------------------------------------------------------------------------------- path fits
 @_jit
-def _fit_row(z, j, tau, iterations, tab, dtab, half, step, lobe, table_v, table_t):
+def _fit_row(z, j, tau, iterations, tab, half, step, lobe, table_v, table_t):
     """Alternating fit of one row's paths (``tau`` (P,), updated in place); returns the amplitudes (P,)."""
     n_lags = z.shape[0]
     n_p = tau.shape[0]
@@ -428,7 +450,7 @@ def _fit_row(z, j, tau, iterations, tab, dtab, half, step, lobe, table_v, table_
         for p in range(n_p):
             k0 = lo * step + half * step + whole[p]
             for i in range(n_fit):
-                basis[p, i] = _tab_fit(tab, dtab, j, k0 + i * step, frac[p])
+                basis[p, i] = _tab_fit(tab, j, k0 + i * step, frac[p])
         gram = np.empty((n_p, n_p), dtype=np.complex128)
         rhs = np.empty(n_p, dtype=np.complex128)
         for p in range(n_p):
@@ -456,7 +478,7 @@ def _fit_row(z, j, tau, iterations, tab, dtab, half, step, lobe, table_v, table_
                 others = 0j
                 for q in range(n_p):
                     if q != p:
-                        others += _tab_fit(tab, dtab, j, k0 + whole[q], frac[q]) * amp[q]
+                        others += _tab_fit(tab, j, k0 + whole[q], frac[q]) * amp[q]
                 rp[d] = _power(z[m] - others)
             best = 1
             for d in range(2, 6):
@@ -468,7 +490,8 @@ def _fit_row(z, j, tau, iterations, tab, dtab, half, step, lobe, table_v, table_
 
 
 @_jit
-def fit_paths(js, z, peaks, n_paths, start, n_start, iterations, tab, dtab, half, step, lobe, table_v, table_t):
+def fit_paths(js, z, peaks, n_paths, start, n_start, iterations, leading_edge, tab, half, step, lobe, table_v,
+              table_t):
     """Delays and complex amplitudes of a few paths per row, first path first (multi-path fit).
 
     Row ``s`` models ``z[s]`` near its peaks as ``sum_p a_p T_j(m - tau_p)``
@@ -476,6 +499,9 @@ def fit_paths(js, z, peaks, n_paths, start, n_start, iterations, tab, dtab, half
     parabola; then ``iterations`` alternations of the least-squares amplitudes
     (over the lags within ``lobe`` of the paths) and each delay's parabola on the
     residual with the other paths removed. A row with one path keeps its parabola.
+    With ``leading_edge`` the first delay is then refitted to the rising half of its main lobe
+    (:func:`leading_edge_delay`). The first path falls back to its single-path (parabola)
+    delay if the fit moved it by more than half a main lobe.
 
     Parameters
     ----------
@@ -490,8 +516,9 @@ def fit_paths(js, z, peaks, n_paths, start, n_start, iterations, tab, dtab, half
         Start delays replacing the parabola, the first ``n_start[s]`` of row ``s``.
     n_start : ndarray, (S,) int64
     iterations : int
-    tab, dtab : ndarray, (n_spk, n_tab) complex
-        Template tables and their forward differences.
+    leading_edge : bool
+    tab : ndarray, (n_spk, n_tab) complex
+        Template tables.
     half, step : int
         Template table layout.
     lobe : int
@@ -504,34 +531,52 @@ def fit_paths(js, z, peaks, n_paths, start, n_start, iterations, tab, dtab, half
     tau : ndarray, (S, W) float
         Delays, decimated samples (fractional indices into ``z``).
     amp : ndarray, (S, W) complex
-    single : ndarray, (S,) float
-        The first path's single-path (parabola) delay.
     """
-    n_rows, n_lags = z.shape
+    n_rows = z.shape[0]
     width = peaks.shape[1]
     tau = np.zeros((n_rows, width))
     amp = np.zeros((n_rows, width), dtype=np.complex128)
-    single = np.empty(n_rows)
-    top = n_lags - 1
     for s in range(n_rows):
-        j = js[s]
-        n_p = n_paths[s]
-        for p in range(n_p):
-            q = peaks[s, p]
-            tau[s, p] = q + parabola_offset(_power(z[s, _clip(q - 1, top)]), _power(z[s, _clip(q, top)]),
-                                            _power(z[s, _clip(q + 1, top)]), table_v[j], table_t[j])
-        single[s] = tau[s, 0]
-        for p in range(n_start[s]):
-            tau[s, p] = start[s, p]
-        amp[s, 0] = z[s, peaks[s, 0]] / tab[j, half * step]
-        if n_p > 1:
-            amp[s, :n_p] = _fit_row(z[s], j, tau[s, :n_p], iterations, tab, dtab, half, step, lobe,
-                                    table_v, table_t)
-    return tau, amp, single
+        _fit_path_set(z[s], js[s], peaks[s, :n_paths[s]], start[s, :n_start[s]], iterations, leading_edge, tab,
+                      half, step, lobe, table_v, table_t, tau[s], amp[s])
+    return tau, amp
 
 
 @_jit
-def cancel_cross_talk(js, z, src, tau, amp, n_paths, has_x, xtab, xdiff, kc, origin, decim, nfft, half, step):
+def _fit_path_set(z, j, peaks, start, iterations, leading_edge, tab, half, step, lobe, table_v, table_t, tau,
+                  amp):
+    """One row of :func:`fit_paths`, with its leading edge and fallback: ``tau``, ``amp`` (>= P,) set in place."""
+    n_p = peaks.shape[0]
+    single = _fit_one(z, j, peaks, start, iterations, tab, half, step, lobe, table_v, table_t, tau, amp)
+    if leading_edge:
+        tau[0] = leading_edge_delay(z, tab[j], tau[:n_p], amp[:n_p], lobe, half, step, 16)
+    if abs(tau[0] - single) > lobe / 2:
+        tau[0] = single
+
+
+@_jit
+def _fit_one(z, j, peaks, start, iterations, tab, half, step, lobe, table_v, table_t, tau, amp):
+    """One row of :func:`fit_paths` (``z`` (L,), ``peaks`` (P,)): ``tau``, ``amp`` (>= P,) set in place.
+
+    Returns the first path's single-path (parabola) delay.
+    """
+    top = z.shape[0] - 1
+    n_p = peaks.shape[0]
+    for p in range(n_p):
+        q = peaks[p]
+        tau[p] = q + parabola_offset(_power(z[_clip(q - 1, top)]), _power(z[_clip(q, top)]),
+                                     _power(z[_clip(q + 1, top)]), table_v[j], table_t[j])
+    single = tau[0]
+    for p in range(start.shape[0]):
+        tau[p] = start[p]
+    amp[0] = z[peaks[0]] / tab[j, half * step]
+    if n_p > 1:
+        amp[:n_p] = _fit_row(z, j, tau[:n_p], iterations, tab, half, step, lobe, table_v, table_t)
+    return single
+
+
+@_jit
+def cancel_cross_talk(js, z, src, tau, amp, n_paths, has_x, xtab, kc, origin, decim, nfft, half, step, lo, hi):
     """Complex correlations with the other speakers' paths leaking into them removed.
 
     A path of chirp ``i`` at lag ``tau`` (amplitude ``a`` in its own filter) appears in
@@ -548,13 +593,15 @@ def cancel_cross_talk(js, z, src, tau, amp, n_paths, has_x, xtab, xdiff, kc, ori
         Its path delays (decimated lags, indices into ``z``) and amplitudes; ``n_paths`` (R,) used.
     has_x : ndarray, (n_spk, n_spk) bool
         ``has_x[i, j]``: chirp i leaks into filter j (a cross-template exists).
-    xtab, xdiff : ndarray, (n_spk, n_spk, n_tab) complex
-        Cross-templates ``X_ij`` at ``[j, i]`` and their forward differences.
+    xtab : ndarray, (n_spk, n_spk, n_tab) complex
+        Cross-templates ``X_ij`` at ``[j, i]`` (linear interpolation, as :func:`_tab_fit`).
     kc : ndarray, (n_spk,) int64
         Centre bin of each filter.
     origin : int
         Decimated stream lag of ``z[:, 0]``.
     decim, nfft, half, step : int
+    lo, hi : ndarray, (S,) int64
+        Row ``s`` is cleaned on the lags ``[lo[s], hi[s])`` only (elsewhere returned as it is).
 
     Returns
     -------
@@ -578,15 +625,150 @@ def cancel_cross_talk(js, z, src, tau, amp, n_paths, has_x, xtab, xdiff, kc, ori
                 w = np.floor(shift)
                 f = shift - w
                 k0 = np.int64(w)
-                for d in range(2 * half + 1):
-                    m = first + d - half
-                    if m < 0 or m >= width:
-                        continue
+                xr, lr = xtab[j, i], leak[r]
+                # lags first - half + d inside [lo, hi) and [0, width)
+                for d in range(max(0, lo[r] - first + half, half - first),
+                               min(2 * half + 1, hi[r] - first + half, width - first + half)):
                     k = k0 + d * step
                     if k <= -1 or k >= n_tab - 1:
                         continue
-                    leak[r, m] += a * (xtab[j, i, k] + f * xdiff[j, i, k])
+                    lr[first + d - half] += a * (xr[k] + f * (xr[k + 1] - xr[k]))
     return z - leak
+
+
+@_jit
+def leading_edge_delay(z, tab, tau, amp, lobe, half, step, grid):
+    """First-path delay from a single-path fit to the rising half of its main lobe.
+
+    A reflection too close to be resolved as its own peak still biases the peak
+    towards it; the rising side of the main lobe, before the peak, is dominated by
+    the direct path. The other fitted paths (``tau[1:]``, ``amp[1:]``) are removed
+    first; candidate delays ``tau[0] + i / grid``, ``|i| <= grid``, each scored by the
+    power its template explains on lags ``[c - lobe, c + max(1, lobe // 4)]``; a parabola
+    through the best three.
+
+    Parameters
+    ----------
+    z : ndarray, (L,) complex
+    tab : ndarray, (n_tab,) complex
+        The speaker's template table (``half``, ``step`` its layout).
+    tau, amp : ndarray, (P,)
+        Fitted paths, first path first.
+    lobe, grid : int
+
+    Returns
+    -------
+    float
+        Delay, decimated samples.
+    """
+    c = np.int64(np.rint(tau[0]))
+    lo, hi = max(0, c - lobe), min(z.shape[0], c + max(1, lobe // 4) + 1)
+    r = z[lo:hi].copy()
+    for i in range(hi - lo):
+        for p in range(1, tau.shape[0]):
+            r[i] -= _tab_lag(tab, lo + i - tau[p], half, step) * amp[p]
+    n_c = 2 * grid + 1
+    proj = np.empty(n_c)
+    for q in range(n_c):
+        cand = tau[0] + (q - grid) / grid
+        y, g = 0j, 0.0
+        for i in range(hi - lo):
+            b = _tab_lag(tab, lo + i - cand, half, step)
+            y += b.conjugate() * r[i]
+            g += _power(b)
+        proj[q] = _power(y) / max(g, 1e-300)
+    best = 0
+    for q in range(1, n_c):
+        if proj[q] > proj[best]:
+            best = q
+    cand = tau[0] + (best - grid) / grid
+    if 0 < best < n_c - 1:
+        a, b, cc = proj[best - 1], proj[best], proj[best + 1]
+        den = a - 2 * b + cc
+        return cand + (0.5 * (a - cc) / den / grid if den < 0 else 0.0)
+    return cand
+
+
+@_jit
+def fit_first_paths(js, env, z, first, later, n_later, max_paths, negligible, sidelobe, xt_iterations, cross_talk,
+                    reach, has_x, xtab, kc, origin, decim, nfft, leading_edge, tab, half, step, lobe,
+                    table_v, table_t):
+    """Sub-sample timing of a round's first paths: multi-path fit, cross-talk cancellation, fit again.
+
+    Per row ``r`` (speaker ``js[r]``, first path at lag ``first[r]``): the paths fitted are the
+    first path and those of its later peaks (``later[r, :n_later[r]]``, strongest first, at most
+    ``max_paths - 1``) whose side lobes at the first path are above ``negligible`` times its power;
+    :func:`fit_paths` on ``z[js[r]]``. Then ``xt_iterations`` times (with more than one row): the
+    rows whose first path a neighbour could bias (:func:`crosstalk_refit`) have the other rows'
+    fitted paths removed (:func:`cancel_cross_talk`) and are fitted again from their delays.
+
+    Parameters
+    ----------
+    js : ndarray, (R,) int64
+    env, z : ndarray, (S, L)
+        Envelope power and complex correlation of every speaker (lag ``origin`` at index 0).
+    first : ndarray, (R,) int64
+    later : ndarray, (R, K) int64
+    n_later : ndarray, (R,) int64
+    max_paths : int
+        Paths per fit (1: the first path alone).
+    negligible : float
+        Power ratio.
+    sidelobe : ndarray, (S, K2) float
+    xt_iterations : int
+    cross_talk, reach : as in :func:`crosstalk_refit`
+    has_x, xtab, kc, origin, decim, nfft : as in :func:`cancel_cross_talk`
+    leading_edge : bool
+    tab, half, step, lobe, table_v, table_t : as in :func:`fit_paths`
+
+    Returns
+    -------
+    tau : ndarray, (R, max_paths) float
+        Delays (decimated samples, indices into ``z``), first path first.
+    amp : ndarray, (R, max_paths) complex
+    n_paths : ndarray, (R,) int64
+    """
+    n_rows = js.shape[0]
+    top = sidelobe.shape[1] - 1
+    peaks = np.zeros((n_rows, max_paths), dtype=np.int64)
+    n_paths = np.ones(n_rows, dtype=np.int64)
+    for r in range(n_rows):
+        j, c = js[r], first[r]
+        peaks[r, 0] = c
+        # only the later paths whose main lobe or side lobes reach the first path matter
+        for q in later[r, :min(n_later[r], max_paths - 1)]:
+            if env[j, q] * sidelobe[j, min(q - c, top)] > negligible * env[j, c]:
+                peaks[r, n_paths[r]] = q
+                n_paths[r] += 1
+    tau = np.zeros((n_rows, max_paths))
+    amp = np.zeros((n_rows, max_paths), dtype=np.complex128)
+    for r in range(n_rows):
+        _fit_path_set(z[js[r]], js[r], peaks[r, :n_paths[r]], tau[r, :0], 2, leading_edge, tab, half, step,
+                      lobe, table_v, table_t, tau[r], amp[r])
+    for _ in range(xt_iterations if n_rows > 1 else 0):
+        # only where a neighbour is loud and near enough (within a chirp) to bias the first path
+        loud = crosstalk_refit(env, js, np.rint(tau[:, 0]).astype(np.int64), cross_talk, reach, negligible)
+        rows = np.nonzero(loud)[0]
+        if rows.shape[0] == 0:
+            continue
+        zr = np.empty((rows.shape[0], z.shape[1]), dtype=np.complex128)
+        lo, hi = np.empty(rows.shape[0], dtype=np.int64), np.empty(rows.shape[0], dtype=np.int64)
+        for a in range(rows.shape[0]):
+            zr[a] = z[js[rows[a]]]
+            # the lags the fit below reads: its paths' main lobes, the delays moving by up to 3 lags an iteration
+            pk = np.rint(tau[rows[a], :n_paths[rows[a]]])
+            lo[a], hi[a] = np.int64(pk.min()) - lobe - 16, np.int64(pk.max()) + lobe + 17
+        cleaned = cancel_cross_talk(js[rows], zr, js, tau, amp, n_paths, has_x, xtab, kc, origin, decim,
+                                    nfft, half, step, lo, hi)
+        for a in range(rows.shape[0]):
+            r = rows[a]
+            n = n_paths[r]
+            start = tau[r, :n].copy()
+            tau[r] = 0.0
+            amp[r] = 0j
+            _fit_path_set(cleaned[a], js[r], np.rint(start).astype(np.int64), start, 2, leading_edge, tab,
+                          half, step, lobe, table_v, table_t, tau[r], amp[r])
+    return tau, amp, n_paths
 
 
 @_jit
@@ -618,7 +800,8 @@ def crosstalk_refit(env, src, first, cross_talk, reach, negligible):
     width = env.shape[1]
     out = np.zeros(n, dtype=np.bool_)
     for a in range(n):
-        j, c = src[a], first[a]
+        j = src[a]
+        c = min(max(first[a], 0), width - 1)  # (a first path at L - 0.5 rounds to L)
         lo, hi = max(0, c - reach), min(c + reach + 1, width)
         for b in range(n):
             i = src[b]
@@ -794,3 +977,124 @@ def first_not_side_lobe(cand, power, s, lookback, rel_floor, sidelobe, sidelobe_
         if not masked:
             return c
     return s
+
+
+@_jit
+def pick_first_paths(js, env, z, bound, lo_w, hi_w, median_in, level0, dyn, cfar_tracked, cfar_untracked, pred_s,
+                     gate_s, origin, dt, track_hw, expect_f, n_pre, lookback, sidelobe, rel, sidelobe_margin, clean_paths,
+                     clean_margin, max_later, tab, half, step, lobe, table_v, table_t):
+    """First-path pick of several speakers in one round (:mod:`frontend.picking` documents the method).
+
+    Per row ``a`` (speaker ``j = js[a]``): the noise floor (median envelope power over
+    the ``n_pre`` lags before the window, or ``median_in[a]`` where that is not NaN;
+    bounded by the dynamic range ``dyn`` below ``level0``, or below the window's maximum over
+    all speakers if ``level0`` is 0); the kept peaks and the strongest in the window
+    (:func:`strongest_peak`); with an earlier candidate, CLEAN (the strongest ``clean_paths``
+    paths fitted, :func:`fit_paths`, and removed, :func:`first_after_clean`) or, without CLEAN
+    or when it finds nothing, :func:`first_not_side_lobe`; then a tracked speaker's late gate.
+
+    Parameters
+    ----------
+    js : ndarray, (R,) int64
+        Speakers to pick.
+    env, z, bound : ndarray, (S, L)
+        Envelope power, complex correlation and cross-talk bound of every speaker.
+    lo_w, hi_w : ndarray, (R,) int64
+        Search windows, indices into ``env``.
+    median_in : ndarray, (R,) float
+        Noise-floor median to use instead of the lags before the window (NaN: those lags).
+    level0, dyn : float
+        Loudest recent pick's power (0: none) and the dynamic range (power ratio).
+    cfar_tracked, cfar_untracked : float
+        CFAR bound over the floor (power ratio) of a tracked / an untracked speaker; ``expect_f`` near a
+        track's prediction.
+    pred_s, gate_s : ndarray, (R,) float
+        A tracked speaker's predicted arrival and late gate, s (``pred_s`` NaN: not tracked).
+    origin : int
+        Decimated stream lag of ``env[:, 0]``; ``dt`` its step, s; ``track_hw`` the expected region's
+        half width, decimated samples.
+    n_pre, lookback : int
+    sidelobe : ndarray, (S, K) float
+        Side-lobe power envelopes.
+    rel, sidelobe_margin, clean_margin : float
+        Power ratios (first path over the strongest; side-lobe and CLEAN margins).
+    clean_paths, max_later : int
+    tab, half, step, lobe, table_v, table_t :
+        As in :func:`fit_paths`.
+
+    Returns
+    -------
+    status : ndarray, (R,) int64
+        1: a pick; 0: none (floor computed); -1: none, empty window (no floor).
+    index : ndarray, (R,) int64
+        Picked lag (index into ``env``).
+    snr_db, rel_db, floor, median, level : ndarray, (R,) float
+        Pick's SNR over the floor and power over the strongest peak, dB; the floor used, its median part
+        and the level used.
+    jump : ndarray, (R,) bool
+        Pick earlier than the prediction by more than the gate.
+    later : ndarray, (R, max_later) int64
+        Kept later peaks (strongest first), the first ``n_later[a]`` of row ``a``.
+    n_later : ndarray, (R,) int64
+    """
+    n, width = js.shape[0], env.shape[1]
+    status = np.full(n, -1, dtype=np.int64)
+    index = np.zeros(n, dtype=np.int64)
+    snr_db, rel_db, floor_o = np.zeros(n), np.zeros(n), np.zeros(n)
+    median_o, level_o = np.zeros(n), np.zeros(n)
+    jump = np.zeros(n, dtype=np.bool_)
+    later = np.zeros((n, max_later), dtype=np.int64)
+    n_later = np.zeros(n, dtype=np.int64)
+    reach = sidelobe.shape[1]
+    for a in range(n):
+        j = js[a]
+        lo, hi = max(lo_w[a], 1), min(hi_w[a], width - 1)
+        if hi <= lo:
+            continue
+        med = median(env[j, max(0, lo - n_pre):lo]) if np.isnan(median_in[a]) else median_in[a]
+        level = level0 if level0 != 0 else env[:, lo:hi].max()
+        floor = med if not level * dyn > med else level * dyn
+        status[a], median_o[a], level_o[a] = 0, med, level
+        if floor <= 0:
+            continue
+        tracked = not np.isnan(pred_s[a])
+        cfar = floor * (cfar_tracked if tracked else cfar_untracked)
+        e_lo, e_hi, e_cfar = 0, 0, cfar
+        if tracked:
+            p = pred_s[a] / dt - origin
+            e_lo, e_hi, e_cfar = np.int64(np.floor(p - track_hw)), np.int64(np.ceil(p + track_hw)) + 1, floor * expect_f
+        cand, power, s, earlier = strongest_peak(env[j], bound[j], lo, hi, lookback, cfar, e_lo, e_hi, e_cfar, rel)
+        if s < 0:
+            continue
+        strongest = power[s]
+        c, pw = -1, 0.0
+        if earlier and clean_paths > 0:
+            # CLEAN: remove the strongest paths, then look for an earlier one in what is left
+            peaks = np.concatenate((cand[s:s + 1], later_peaks(cand, power, cand[s], reach, clean_paths - 1)))
+            tau = np.zeros(peaks.shape[0])
+            amp = np.zeros(peaks.shape[0], dtype=np.complex128)
+            _fit_path_set(z[j], j, peaks, tau[:0], 2, False, tab, half, step, lobe, table_v, table_t, tau, amp)
+            res = residual_power(env[j], z[j], tab[j], tau, amp, max(0, peaks.min() - lookback - 2),
+                                 min(width, peaks.max() + 2), half, step)
+            c = first_after_clean(env[j], res, bound[j], peaks, sidelobe[j], lookback, cfar, e_lo, e_hi, e_cfar,
+                                  strongest * rel, clean_margin, sidelobe_margin)
+            if c >= 0:
+                pw = res[c]
+            else:
+                earlier = False
+        if c < 0:
+            first = s
+            if earlier:
+                first = first_not_side_lobe(cand, power, s, lookback, strongest * rel, sidelobe[j], sidelobe_margin)
+            c, pw = cand[first], power[first]
+        if tracked:
+            late = (c + origin) * dt - pred_s[a]
+            if late > gate_s[a]:
+                continue  # a reflection: the direct path was missed
+            jump[a] = late < -gate_s[a]
+        status[a], index[a], floor_o[a] = 1, c, floor
+        snr_db[a], rel_db[a] = 10 * np.log10(pw / floor), 10 * np.log10(pw / strongest)
+        lp = later_peaks(cand, power, c, reach, max_later)
+        n_later[a] = lp.shape[0]
+        later[a, :lp.shape[0]] = lp
+    return status, index, snr_db, rel_db, floor_o, median_o, level_o, jump, later, n_later

@@ -32,8 +32,10 @@ the exact complex template, removing the bias a nearby reflection's main lobe
 or side lobes put on the first path; :meth:`MatchedFilterBank.cancel_cross_talk`
 removes the neighbouring speakers' fitted paths through the exact cross-templates.
 :meth:`MatchedFilterBank.fit_paths_many` and :meth:`MatchedFilterBank.cancel_cross_talk_many`
-do the same for all speakers of a round in one call: these problems are small
-(a few paths, ~100 lags), so their loops are compiled (:mod:`frontend.kernels`).
+do the same for several speakers in one call, :meth:`MatchedFilterBank.fit_first_paths`
+the whole sub-sample timing of a round (fits, cancellation, fits again): these
+problems are small (a few paths, ~100 lags), so their loops are compiled
+(:mod:`frontend.kernels`).
 """
 
 from __future__ import annotations
@@ -155,36 +157,35 @@ class MatchedFilterBank:
         """
         return self._interp(self._ctab[j], lag_dec)
 
-    def _complex_tables(self, spectra: list[np.ndarray], up: int = 16) -> None:
-        """Tables of :meth:`template_complex`: one zero-padded inverse FFT per speaker."""
+    def _complex_tables(self, spectra: list[np.ndarray], up: int = 16, chunk: int = 8) -> None:
+        """Tables of :meth:`template_complex` and the cross-templates: zero-padded inverse FFTs.
+
+        Batched ``chunk`` rows per call (each row's transform is the same as alone, twice as fast).
+        """
         n = self.nfft * up // self.decim  # lag step: 1 / up decimated sample
         half = self.n_chirp_dec + 2
         self._tab_step, self._tab_half = up, half
-        self._ctab = np.zeros((self.n_speakers, 2 * half * up + 1), dtype=np.complex128)
-        self._xtab: dict[tuple[int, int], np.ndarray] = {}
-        for j in range(self.n_speakers):
-            used = self._h[j] != 0
-            k = self._src[j][used] - self._kc[j]
-            for i in range(self.n_speakers):
-                if i != j and self.cross_talk[i, j] < 1e-5:
-                    continue  # below -50 dB: nothing to cancel
-                spec = np.zeros(n, dtype=np.complex128)
-                spec[k % n] = spectra[i][self._src[j][used]] * self._h[j][used] * self.decim
-                t = np.fft.ifft(spec) * n / self.nfft
-                t = np.concatenate([t[-half * up:], t[:half * up + 1]])
-                if i == j:
-                    self._ctab[j] = t
-                else:
-                    self._xtab[(i, j)] = t
-        self._dtab = np.diff(self._ctab, axis=1, append=0.0)  # slopes for the linear interpolation
+        n_spk = self.n_speakers
+        self._ctab = np.zeros((n_spk, 2 * half * up + 1), dtype=np.complex128)
         # the cross-templates into each filter j stacked by source speaker (zero rows: nothing to cancel)
-        self._xstack = np.zeros((self.n_speakers, self.n_speakers, self._ctab.shape[1]), dtype=np.complex128)
-        for (i, j), t in self._xtab.items():
-            self._xstack[j, i] = t
-        self._xdiff = np.diff(self._xstack, axis=2, append=0.0)
-        self._has_x = np.zeros((self.n_speakers, self.n_speakers), dtype=np.bool_)  # [i, j]: i leaks into j
-        for i, j in self._xtab:
-            self._has_x[i, j] = True
+        self._xstack = np.zeros((n_spk, n_spk, self._ctab.shape[1]), dtype=np.complex128)
+        self._has_x = np.zeros((n_spk, n_spk), dtype=np.bool_)  # [i, j]: i leaks into j
+        # (chirp i, filter j); below -50 dB cross-talk nothing to cancel
+        pairs = [(i, j) for j in range(n_spk) for i in range(n_spk) if i == j or not self.cross_talk[i, j] < 1e-5]
+        for c0 in range(0, len(pairs), chunk):
+            spec = np.zeros((len(pairs[c0:c0 + chunk]), n), dtype=np.complex128)
+            for row, (i, j) in enumerate(pairs[c0:c0 + chunk]):
+                used = self._h[j] != 0
+                k = self._src[j][used] - self._kc[j]
+                spec[row, k % n] = spectra[i][self._src[j][used]] * self._h[j][used] * self.decim
+            t = np.fft.ifft(spec, axis=-1)
+            t = np.concatenate([t[:, -half * up:], t[:, :half * up + 1]], axis=1) * n / self.nfft
+            for row, (i, j) in enumerate(pairs[c0:c0 + chunk]):
+                if i == j:
+                    self._ctab[j] = t[row]
+                else:
+                    self._xstack[j, i] = t[row]
+                    self._has_x[i, j] = True
 
     def template(self, j: int, lag_dec: np.ndarray) -> np.ndarray:
         """Noise-free envelope magnitude of speaker ``j``'s own chirp at (fractional) decimated lags."""
@@ -203,17 +204,18 @@ class MatchedFilterBank:
 
     def _sidelobe_envelope(self) -> np.ndarray:
         """(n_speakers, n_chirp_dec + 2): max-hold of the template power at |lag| (+-1 sample), / peak power."""
-        n = self.n_chirp_dec + 2
-        out = np.ones((self.n_speakers, n))
+        n, d = self.n_chirp_dec + 2, self.decim
+        # template at every full-rate lag (D per decimated sample), by one inverse FFT per speaker (batched)
+        spec = np.zeros((self.n_speakers, self.nfft), dtype=np.complex128)
         for j in range(self.n_speakers):
-            # template at every full-rate lag (D per decimated sample), by one inverse FFT
             used = self._h[j] != 0
-            spec = np.zeros(self.nfft, dtype=np.complex128)
-            spec[self._src[j][used] - self._src[j][0]] = self._own[j][used] * self._h[j][used] * self.decim
-            t = (np.abs(np.fft.ifft(spec)) / self.peak[j]) ** 2
-            t = t[:(n + 1) * self.decim + 1]
-            for i in range(2, n):
-                out[j, i] = t[(i - 1) * self.decim:(i + 1) * self.decim + 1].max()
+            spec[j, self._src[j][used] - self._src[j][0]] = self._own[j][used] * self._h[j][used] * self.decim
+        t = (np.abs(np.fft.ifft(spec, axis=-1)) / self.peak[:, None]) ** 2
+        # decimated lag i: the maximum over full-rate lags (i - 1) D .. (i + 1) D
+        block = t[:, :n * d].reshape(self.n_speakers, n, d).max(axis=2)  # lags m D .. m D + D - 1
+        out = np.ones((self.n_speakers, n))
+        i = np.arange(2, n)
+        out[:, 2:] = np.maximum(np.maximum(block[:, i - 1], block[:, i]), t[:, (i + 1) * d])
         return out
 
     def _cross_talk(self, chirps: list[np.ndarray]) -> np.ndarray:
@@ -268,17 +270,49 @@ class MatchedFilterBank:
         for s, t in enumerate(start or ()):
             n_start[s] = n = min(len(t), width)
             st[s, :n] = t[:n]
-        tau, amp, single = kernels.fit_paths(np.asarray(js, dtype=np.int64), np.ascontiguousarray(z, np.complex128),
-                                             pk, n_paths, st, n_start, iterations, self._ctab, self._dtab,
-                                             self._tab_half, self._tab_step, self.main_lobe_dec, self._table_v,
-                                             self._table_t)
-        if leading_edge:
-            for s in range(n_rows):
-                tau[s, 0] = self._leading_edge(int(js[s]), z[s], tau[s, :n_paths[s]], amp[s, :n_paths[s]])
-        # the first path falls back to its single-path estimate if the fit moved it by over half a main lobe
-        moved = np.abs(tau[:, 0] - single) > self.main_lobe_dec / 2
-        tau[moved, 0] = single[moved]
+        tau, amp = kernels.fit_paths(np.asarray(js, dtype=np.int64), np.asarray(z, np.complex128), pk, n_paths, st,
+                                     n_start, iterations, leading_edge, self._ctab, self._tab_half, self._tab_step,
+                                     self.main_lobe_dec, self._table_v, self._table_t)
         return [(tau[s, :n], amp[s, :n]) for s, n in enumerate(n_paths)]
+
+    def fit_first_paths(self, js: list[int], env: np.ndarray, z: np.ndarray, first: list[int], later: list[list[int]],
+                        max_paths: int, negligible: float, crosstalk_iterations: int, origin: int,
+                        leading_edge: bool = False) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Sub-sample timing of one round's first paths (one compiled call, :func:`frontend.kernels.fit_first_paths`).
+
+        Each first path is fitted jointly with those of its ``later`` peaks (strongest first, at
+        most ``max_paths - 1``) whose side lobes reach it (above ``negligible`` times its power,
+        a power ratio) (:meth:`fit_paths`); then, ``crosstalk_iterations`` times, where a
+        neighbour is loud and near enough to bias a first path, the other speakers' fitted
+        paths are removed from that speaker's correlation (:meth:`cancel_cross_talk`) and it is
+        fitted again.
+
+        Parameters
+        ----------
+        js : list of int
+            Speakers with a first path (rows of ``env`` and ``z``).
+        env, z : ndarray, (S, L)
+            Envelope power and complex baseband correlation of every speaker; ``z[:, 0]`` at
+            decimated stream lag ``origin``.
+        first : list of int
+            First-path lags (indices into ``z``); ``later`` their later peaks.
+
+        Returns
+        -------
+        dict
+            Speaker -> (tau (P,), amp (P,)): delays (decimated samples, indices into ``z``)
+            and complex amplitudes, first path first.
+        """
+        n_later = np.array([len(q) for q in later], dtype=np.int64)
+        pad = np.zeros((len(js), max(1, int(n_later.max(initial=0)))), dtype=np.int64)
+        for r, q in enumerate(later):
+            pad[r, :len(q)] = q
+        tau, amp, n_paths = kernels.fit_first_paths(
+            np.asarray(js, dtype=np.int64), env, z, np.asarray(first, dtype=np.int64), pad, n_later, max(1, max_paths),
+            negligible, self.sidelobe, crosstalk_iterations, self.cross_talk, self.n_chirp_dec, self._has_x,
+            self._xstack, self._kc, int(origin), self.decim, self.nfft, leading_edge, self._ctab,
+            self._tab_half, self._tab_step, self.main_lobe_dec, self._table_v, self._table_t)
+        return {j: (tau[r, :n_paths[r]], amp[r, :n_paths[r]]) for r, j in enumerate(js)}
 
     def split_first(self, j: int, z: np.ndarray, tau: np.ndarray, amp: np.ndarray, noise_power: float,
                     min_gain: float, min_power: float) -> float:
@@ -326,29 +360,6 @@ class MatchedFilterBank:
             return float(t1)
         return float(tau[0])
 
-    def _leading_edge(self, j: int, z: np.ndarray, tau: np.ndarray, amp: np.ndarray, grid: int = 16) -> float:
-        """First-path delay from a single-path fit to the rising half of its main lobe.
-
-        A reflection too close to be resolved as its own peak still biases the
-        peak towards it; the rising side of the main lobe, before the peak, is
-        dominated by the direct path. The other fitted paths are removed first.
-        """
-        lobe = self.main_lobe_dec
-        c = int(round(tau[0]))
-        m = np.arange(max(0, c - lobe), min(len(z), c + max(1, lobe // 4) + 1))
-        r = z[m]
-        if len(tau) > 1 and len(amp) == len(tau):
-            r = r - self._interp(self._ctab[j], m[:, None] - tau[None, 1:]) @ amp[1:]
-        cand = tau[0] + np.arange(-grid, grid + 1) / grid
-        basis = self._interp(self._ctab[j], m[:, None] - cand[None, :])  # (len(m), 2 grid + 1)
-        proj = np.abs(basis.conj().T @ r) ** 2 / np.maximum(np.sum(np.abs(basis) ** 2, axis=0), 1e-300)
-        i = int(np.argmax(proj))
-        if 0 < i < len(cand) - 1:
-            a, b, cc = proj[i - 1:i + 2]
-            den = a - 2 * b + cc
-            return float(cand[i] + (0.5 * (a - cc) / den / grid if den < 0 else 0.0))
-        return float(cand[i])
-
     def cancel_cross_talk(self, j: int, z: np.ndarray, paths: dict[int, tuple[np.ndarray, np.ndarray]],
                           origin: int = 0) -> np.ndarray:
         """``z`` (speaker ``j``'s baseband correlation) minus the other speakers' fitted paths leaking into it.
@@ -374,8 +385,10 @@ class MatchedFilterBank:
         for g, (t, a) in enumerate(paths.values()):
             tau[g, :len(t)], amp[g, :len(t)] = t, a
         return kernels.cancel_cross_talk(np.asarray(js, dtype=np.int64), np.ascontiguousarray(z, np.complex128),
-                                         src, tau, amp, n_paths, self._has_x, self._xstack, self._xdiff, self._kc,
-                                         int(origin), self.decim, self.nfft, self._tab_half, self._tab_step)
+                                         src, tau, amp, n_paths, self._has_x, self._xstack, self._kc,
+                                         int(origin), self.decim, self.nfft, self._tab_half, self._tab_step,
+                                         np.zeros(len(js), dtype=np.int64),
+                                         np.full(len(js), z.shape[1], dtype=np.int64))
 
     def _interp(self, tab: np.ndarray, lag_dec: np.ndarray) -> np.ndarray:
         """Linear interpolation in a template table at decimated lags (0 outside the table)."""

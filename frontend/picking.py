@@ -26,17 +26,22 @@ filter).
 Track-before-detect: where a tracked speaker's direct path is expected
 (prediction +- ``track_halfwidth_s``) the CFAR bound is lowered to
 ``track_threshold_db``, so a direct path too weak for the blind threshold is
-still found next to its stronger reflections.
+still found next to its stronger reflections; a tracked speaker's pick later
+than the prediction by more than the late gate is a reflection and dropped.
+
+:class:`FirstPathPicker` picks every speaker of a round in one compiled call
+(:func:`frontend.kernels.pick_first_paths`, the CLEAN fits included).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator
 from typing import NamedTuple
 
 import numpy as np
 
 from frontend import kernels
+from frontend.config import FrontendConfig
+from frontend.matched import MatchedFilterBank
 
 
 class Pick(NamedTuple):
@@ -56,92 +61,76 @@ def local_maxima(env: np.ndarray, lo: int, hi: int) -> np.ndarray:
     return kernels.local_maxima(env, int(lo), int(hi))
 
 
-def pick_first_path(env: np.ndarray, lo: int, hi: int, floor: float, bound: np.ndarray, sidelobe: np.ndarray,
-                    lookback: int, threshold_db: float, rel_db: float, sidelobe_margin_db: float,
-                    expect: tuple[int, int] | None = None, expect_threshold_db: float | None = None,
-                    max_later: int = 4, clean: Callable[[list[int]], np.ndarray] | None = None,
-                    clean_margin_db: float = -6.0, clean_paths: int = 3) -> Pick | None:
-    """Pick the first path of one arrival.
+class FirstPathPicker:
+    """First-path picking of every speaker of a round in one compiled call (:func:`frontend.kernels.pick_first_paths`).
 
     Parameters
     ----------
-    env : ndarray, (L,)
-        Envelope power of this speaker's filter (decimated lags).
-    lo, hi : int
-        Search window for the strongest peak, indices into ``env``.
-    floor : float
-        Noise-floor power.
-    bound : ndarray, (L,)
-        Cross-talk power bound per lag (0 where none).
-    sidelobe : ndarray, (K,)
-        Side-lobe power envelope of this chirp relative to its peak, by |lag|.
-    lookback : int
-        How far before the strongest peak the first path is searched, samples.
-    threshold_db, rel_db, sidelobe_margin_db : float
-        See the module docstring.
-    expect : (int, int), optional
-        Index range where a tracked direct path is expected; there the CFAR
-        bound is ``expect_threshold_db`` instead (track-before-detect).
-    clean : callable, optional
-        ``clean(peaks) -> residual envelope power`` (like ``env``) with the paths
-        at ``peaks`` fitted and removed. When given, earlier peaks are looked for
-        in the residual of the strongest ``clean_paths`` paths (their side lobes
-        gone); the raw envelope there must still exceed the removed paths' side-lobe
-        envelope by ``clean_margin_db`` (paths merged in the strongest peak leave
-        side lobes the fit does not remove).
-
-    Returns
-    -------
-    Pick or None when no peak clears the bounds.
+    mf : MatchedFilterBank
+        Side-lobe envelopes and templates (the CLEAN fit).
+    cfg : FrontendConfig
+    dt_s : float
+        Decimated lag step, s.
+    n_pre : int
+        Lags before a window whose median envelope power is the noise floor.
+    dynamic_range : float
+        Power ratio: the floor is at least the loudest recent pick's power times this.
+    max_later : int
+        Later peaks returned per pick (for the multi-path fit).
     """
-    steps = first_path_steps(env, lo, hi, floor, bound, sidelobe, lookback, threshold_db, rel_db,
-                             sidelobe_margin_db, expect, expect_threshold_db, max_later, clean is not None,
-                             clean_margin_db, clean_paths)
-    try:
-        peaks = next(steps)
-        while True:
-            peaks = steps.send(clean(peaks))
-    except StopIteration as done:
-        return done.value
 
+    def __init__(self, mf: MatchedFilterBank, cfg: FrontendConfig, dt_s: float, n_pre: int, dynamic_range: float,
+                 max_later: int = 4):
+        self.mf, self.cfg, self.dt_s, self.n_pre = mf, cfg, dt_s, n_pre
+        self.dyn, self.max_later = dynamic_range, max_later
+        self.lookback = int(round(cfg.first_path_window_s / dt_s))
+        self.track_hw = cfg.track_halfwidth_s / dt_s
+        # CFAR bound over the floor (power ratio): tracked speaker, (re)acquired speaker, near the prediction
+        self._cfar = (10 ** (cfg.threshold_db / 10), 10 ** ((cfg.threshold_db + cfg.reacquire_extra_db) / 10))
+        self._expect = 10 ** (cfg.track_threshold_db / 10)
+        self._rel = 10 ** (-cfg.first_path_rel_db / 10)
+        self._sl_margin = 10 ** (cfg.sidelobe_margin_db / 10)
+        self._clean_margin = 10 ** (cfg.clean_margin_db / 10)
 
-def first_path_steps(env: np.ndarray, lo: int, hi: int, floor: float, bound: np.ndarray, sidelobe: np.ndarray,
-                     lookback: int, threshold_db: float, rel_db: float, sidelobe_margin_db: float,
-                     expect: tuple[int, int] | None = None, expect_threshold_db: float | None = None,
-                     max_later: int = 4, clean: bool = False, clean_margin_db: float = -6.0,
-                     clean_paths: int = 3) -> Generator[list[int], np.ndarray, Pick | None]:
-    """:func:`pick_first_path` as a generator, so that the CLEAN fits of several speakers can be batched.
+    def pick(self, js: list[int], env: np.ndarray, z: np.ndarray, bound: np.ndarray, lo: list[int], hi: list[int],
+             median: list[float], level: float, pred_s: list[float], gate_s: list[float], origin: int
+             ) -> list[tuple[Pick | None, bool, tuple[float, float] | None]]:
+        """Pick speakers ``js``' first paths.
 
-    With ``clean``, it may yield the peaks to remove and expects the residual envelope
-    power (like ``env``) sent back; it returns the Pick (or None). The loops are
-    compiled (:mod:`frontend.kernels`).
-    """
-    cfar = floor * 10 ** (threshold_db / 10)
-    expect_lo, expect_hi = expect if expect is not None else (0, 0)
-    expect_cfar = floor * 10 ** (expect_threshold_db / 10) if expect is not None else cfar
-    rel = 10 ** (-rel_db / 10)
-    cand, power, s, earlier = kernels.strongest_peak(env, bound, lo, hi, lookback, cfar, expect_lo, expect_hi,
-                                                     expect_cfar, rel)
-    if s < 0:
-        return None
-    strongest = power[s]
-    sl_margin = 10 ** (sidelobe_margin_db / 10)
-    reach = len(sidelobe)
-    first = s
-    if earlier and clean:
-        # CLEAN: remove the strongest paths, then look for an earlier one in what is left
-        peaks = np.concatenate([cand[s:s + 1], kernels.later_peaks(cand, power, cand[s], reach, clean_paths - 1)])
-        res = yield peaks.tolist()
-        c = kernels.first_after_clean(env, res, bound, peaks, sidelobe, lookback, cfar, expect_lo, expect_hi,
-                                      expect_cfar, strongest * rel, 10 ** (clean_margin_db / 10), sl_margin)
-        if c >= 0:
-            return Pick(index=c, snr_db=float(10 * np.log10(res[c] / floor)),
-                        rel_db=float(10 * np.log10(res[c] / strongest)),
-                        later=kernels.later_peaks(cand, power, c, reach, max_later).tolist(), floor=floor)
-        earlier = False
-    if earlier:
-        first = kernels.first_not_side_lobe(cand, power, s, lookback, strongest * rel, sidelobe, sl_margin)
-    c = int(cand[first])
-    return Pick(index=c, snr_db=float(10 * np.log10(power[first] / floor)),
-                rel_db=float(10 * np.log10(power[first] / strongest)),
-                later=kernels.later_peaks(cand, power, c, reach, max_later).tolist(), floor=floor)
+        Parameters
+        ----------
+        js : list of int
+            Speakers (rows of ``env``, ``z``, ``bound``).
+        env, z, bound : ndarray, (S, L)
+            Envelope power, complex baseband correlation, cross-talk bound, every speaker.
+        lo, hi : list of int
+            Search windows (indices into ``env``), per speaker of ``js``.
+        median : list of float
+            Noise-floor median where the window has too few lags before it (else NaN).
+        level : float
+            Loudest recent pick's envelope power (0: none yet).
+        pred_s : list of float
+            Each speaker's predicted arrival (lag ``origin`` at 0 s), NaN when not tracked:
+            lowers the CFAR bound near it; a pick later than it by over ``gate_s`` is dropped.
+        origin : int
+            Decimated stream lag of ``env[:, 0]``.
+
+        Returns
+        -------
+        list of (Pick or None, jump, (median, level) or None)
+            ``jump``: the pick is earlier than the prediction by more than the gate; the floor's
+            median part and the level used (None when the window was empty).
+        """
+        mf, cfg = self.mf, self.cfg
+        status, index, snr_db, rel_db, floor, med, lev, jump, later, n_later = kernels.pick_first_paths(
+            np.array(js, dtype=np.int64), env, z, bound, np.array(lo, dtype=np.int64), np.array(hi, dtype=np.int64),
+            np.array(median), float(level), self.dyn, self._cfar[0], self._cfar[1], np.array(pred_s),
+            np.array(gate_s), int(origin), self.dt_s, self.track_hw, self._expect, self.n_pre, self.lookback,
+            mf.sidelobe, self._rel, self._sl_margin, cfg.clean_paths, self._clean_margin, self.max_later, mf._ctab,
+            mf._tab_half, mf._tab_step, mf.main_lobe_dec, mf._table_v, mf._table_t)
+        out = []
+        for a, st in enumerate(status.tolist()):
+            pick = Pick(int(index[a]), float(snr_db[a]), float(rel_db[a]), later[a, :n_later[a]].tolist(),
+                        float(floor[a])) if st == 1 else None
+            out.append((pick, bool(jump[a]), (float(med[a]), float(lev[a])) if st >= 0 else None))
+        return out

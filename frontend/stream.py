@@ -5,7 +5,9 @@ large blocks, and nothing the core computes depends on how the caller blocks
 the audio, so streaming with any block size gives the batch arrivals bit for bit:
 
 * a fixed overlap-save grid (segments of ``nfft`` samples every ``hop``) feeds
-  acquisition and the noise floors;
+  acquisition and the noise floors; a segment is correlated only when first used
+  (acquisition, a noise floor or a window wider than a round's own segment), so in
+  steady state the grid costs nothing;
 * each round is processed from its own overlap-save segment, the one whose
   valid lags end where the round needs them (``lookahead_s`` after the
   latest predicted arrival, or its whole search window plus a chirp length for a
@@ -20,15 +22,16 @@ full FFT hop. The very first rounds wait for acquisition
 Per round: (1) first-path pick per speaker in its search window, gated
 against its track; (2) joint multi-path fit of each first path; (3) cross-talk
 cancellation between speakers and a second fit; (4) arrivals reported, tracks
-updated. Each step runs for all speakers at once (the CLEAN fits of step 1, the
-fits of steps 2 and 3 are one batched fit each), in compiled kernels
-(:mod:`frontend.kernels`): per-call overhead, not arithmetic, is the cost of
+updated. Steps 1 and 2-3 are one compiled call each for all speakers
+(:class:`frontend.picking.FirstPathPicker`, :meth:`frontend.matched.MatchedFilterBank.fit_first_paths`,
+:mod:`frontend.kernels`): per-call overhead, not arithmetic, is the cost of
 these small problems.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -40,8 +43,9 @@ from frontend import kernels
 from frontend.chirps import waveform
 from frontend.config import FrontendConfig
 from frontend.matched import MatchedFilterBank
-from frontend.picking import first_path_steps
+from frontend.picking import FirstPathPicker
 from frontend.rounds import Track, fold_phases, round_start_phase
+from frontend.synth import recording
 
 log = logging.getLogger(__name__)
 
@@ -97,12 +101,13 @@ class StreamingDetector:
             raise ValueError("period_s is required with a list of chirp waveforms")
         self.fs_hz, self.period_s, self.first_s = float(fs_hz), float(period_s), first_s
         self.mf = MatchedFilterBank(chirps, fs_hz, cfg.nfft, cfg.oversample, cfg.crosstalk_weight)
+        self._chirps = chirps
         self.n_speakers = len(chirps)
         dt = self.mf.dt_s
         self._dt = dt
         self._lookback = int(round(cfg.first_path_window_s / dt))
-        self._track_hw = cfg.track_halfwidth_s / dt
         self._n_pre = int(round(cfg.floor_window_s / dt))
+        self._picker = FirstPathPicker(self.mf, cfg, dt, self._n_pre, 10 ** (-DYNAMIC_RANGE_DB / 10))
         # data needed after a window: later paths (a chirp length) and their main lobes for the fit
         self._ahead = self.mf.n_chirp_dec + self.mf.main_lobe_dec + 8
         # per-round change of an arrival time: motion, plus 100 ppm of clock drift
@@ -119,11 +124,14 @@ class StreamingDetector:
         self._audio_off = 0
         self._audio = self._audio_buf
         self._audio_start = 0
+        # the fixed grid: segment s covers the decimated lags [s hop_dec, (s + 1) hop_dec); it is complete
+        # (and counted in _n_grid) once its audio is in, and computed only when first used (_grid_segment)
         self._buf_start = 0  # start of the fixed grid's next segment, samples
-        self._env = np.zeros((self.n_speakers, 0), dtype=np.complex128)  # complex baseband correlation
-        self._env_start = 0
-        self._floor = np.zeros((self.n_speakers, 0))  # noise floor per segment (median envelope power)
-        self._floor_start = 0  # segment number of self._floor[:, 0]
+        self._n_grid = 0  # complete segments
+        self._grid_z: dict[int, np.ndarray] = {}  # computed segments: complex baseband correlation
+        self._grid_floor: dict[int, np.ndarray] = {}  # ... and their noise floor (median envelope power)
+        self._env_start = 0  # grid lags before this are no longer needed
+        self._floor_start = 0  # grid segments before this are no longer used for noise floors
         self._valid_end: int | None = None  # decimated lag end once the stream is finished
         self.samples_seen = 0
         self.clipped = 0
@@ -131,7 +139,7 @@ class StreamingDetector:
         # association state
         self._acq_start = 0
         self._tracks: list[Track | None] = [None] * self.n_speakers
-        self._misses = np.zeros(self.n_speakers, dtype=np.int64)
+        self._misses = [0] * self.n_speakers  # rounds missed in a row
         self._pending: list[tuple[int, float] | None] = [None] * self.n_speakers  # unconfirmed jump
         self._next_k: int | None = None
         self._cached: tuple[int, list[tuple[int, int]], int] | None = None  # next round: windows, need
@@ -141,6 +149,22 @@ class StreamingDetector:
         self._level = 0.0  # envelope power of the loudest recent pick
 
     # ------------------------------------------------------------------ input
+    def warm_up(self) -> None:
+        """Run the compiled kernels once, on a short synthetic stream of this detector's chirps.
+
+        numba compiles the kernels on their first use (about 17 s with a cold cache,
+        after an install or upgrade; 0.3 s to load them from the cache). Inside a live
+        stream that would stall the first rounds and overflow the input queue, so a
+        live run calls this before it opens the device. This detector is not touched.
+        """
+        n = len(self._chirps)
+        arrivals_s = (np.arange(8)[:, None] + 0.3) * self.period_s + 0.003 * np.arange(n)[None, :]
+        x = recording(self._chirps, self.fs_hz, arrivals_s, 9 * self.period_s,
+                      echoes=[[(0.002, 0.7)]] * n, noise_std=1e-3)
+        other = StreamingDetector(self._chirps, self.fs_hz, self.cfg, period_s=self.period_s)
+        other.push(0.2 / n * x)
+        other.flush()
+
     def push(self, block: np.ndarray) -> list[Arrival]:
         """Feed the next samples (any length); return arrivals of rounds completed by them."""
         block = np.asarray(block, dtype=np.float64)
@@ -156,7 +180,7 @@ class StreamingDetector:
         self._append(block)
         out: list[Arrival] = []
         while self.samples_seen - self._buf_start >= self.mf.nfft:
-            self._segment()
+            self._complete_segment()
             out += self._advance()
         return out + self._advance()
 
@@ -166,7 +190,7 @@ class StreamingDetector:
             n_valid = max(0, self.samples_seen - self.mf.n_chirp + 1)  # lags whose whole chirp was recorded
             self._valid_end = -(-n_valid // self.mf.decim)
             while self._buf_start < n_valid:
-                self._segment()
+                self._complete_segment()
         return self._advance()
 
     def _append(self, block: np.ndarray) -> None:
@@ -185,24 +209,41 @@ class StreamingDetector:
         seg = self._audio[start - self._audio_start:start - self._audio_start + self.mf.nfft]
         return seg if len(seg) == self.mf.nfft else np.pad(seg, (0, self.mf.nfft - len(seg)))
 
-    def _segment(self) -> None:
-        """The next segment of the fixed overlap-save grid (acquisition, noise floors, wide windows)."""
-        z = self.mf.baseband(self._samples(self._buf_start), self._buf_start)
-        self._env = np.concatenate([self._env, z], axis=1)
-        power = z[:, ::4].real ** 2 + z[:, ::4].imag ** 2
-        k = power.shape[1] // 2  # the median per speaker (as np.median: partition, mean of the middle two)
-        if power.shape[1] % 2:
-            med = np.partition(power, k, axis=1)[:, k]
-        else:
-            part = np.partition(power, (k - 1, k), axis=1)
-            med = (part[:, k - 1] + part[:, k]) / 2
-        self._floor = np.concatenate([self._floor, med[:, None]], axis=1)
+    def _complete_segment(self) -> None:
+        """The fixed grid's next segment has its audio (or the stream ended): count it, compute it later."""
+        self._n_grid += 1
         self._buf_start += self.mf.hop
+
+    def _grid_segment(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """Segment ``s`` of the fixed overlap-save grid (computed on first use): (z (S, hop_dec), floor (S,))."""
+        if s not in self._grid_z:
+            start = s * self.mf.hop
+            if start < self._audio_start:  # (an invariant of _trim: the audio of every usable segment is kept)
+                raise RuntimeError(f"grid segment {s} requested after its audio was dropped")
+            z = self.mf.baseband(self._samples(start), start)
+            power = z[:, ::4].real ** 2 + z[:, ::4].imag ** 2
+            k = power.shape[1] // 2  # the median per speaker (as np.median: partition, mean of the middle two)
+            if power.shape[1] % 2:
+                med = np.partition(power, k, axis=1)[:, k]
+            else:
+                part = np.partition(power, (k - 1, k), axis=1)
+                med = (part[:, k - 1] + part[:, k]) / 2
+            self._grid_z[s], self._grid_floor[s] = z, med
+        return self._grid_z[s], self._grid_floor[s]
+
+    def _grid(self, lo: int, hi: int) -> np.ndarray:
+        """Fixed-grid complex envelope at decimated lags [lo, hi) (complete segments only), (S, hi - lo)."""
+        h = self.mf.hop_dec
+        hi = min(hi, self._n_grid * h)
+        parts = [self._grid_segment(s)[0][:, max(lo - s * h, 0):hi - s * h] for s in range(lo // h, -(-hi // h))]
+        if not parts:
+            return np.zeros((self.n_speakers, 0), dtype=np.complex128)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
     @property
     def _env_end(self) -> int:
         """End of the fixed grid's envelope, decimated lags."""
-        end = self._env_start + self._env.shape[1]
+        end = self._n_grid * self.mf.hop_dec
         return end if self._valid_end is None else min(end, self._valid_end)
 
     def _round_segment(self, need: int) -> int:
@@ -227,19 +268,16 @@ class StreamingDetector:
         own = z[:, max(0, lo - seg0):hi - seg0]
         if lo >= seg0:
             return own
-        return np.concatenate([self._env[:, lo - self._env_start:seg0 - self._env_start], own], axis=1)
+        return np.concatenate([self._grid(lo, seg0), own], axis=1)
 
     def _trim(self, keep_from: int) -> None:
-        cut = keep_from - self._env_start
-        if cut > 0:
-            self._env = self._env[:, cut:]
-            self._env_start = keep_from
-        drop = (keep_from - self._n_period) // self.mf.hop_dec - 1 - self._floor_start
-        if drop > 0:
-            self._floor = self._floor[:, drop:]
-            self._floor_start += drop
-        # audio: the fixed grid's next segment and every round segment still to come start after this
-        drop = min(self._buf_start, self._env_start * self.mf.decim) - self.mf.nfft - self._audio_start
+        self._env_start = max(self._env_start, keep_from)
+        self._floor_start = max(self._floor_start, (keep_from - self._n_period) // self.mf.hop_dec - 1)
+        first = min(self._env_start // self.mf.hop_dec, self._floor_start)  # the first grid segment still used
+        for s in [s for s in self._grid_z if s < first]:
+            del self._grid_z[s], self._grid_floor[s]
+        # audio: the grid segments still used and every round segment still to come start after this
+        drop = min(first * self.mf.hop, self._env_start * self.mf.decim - self.mf.nfft) - self._audio_start
         if drop > 0:
             self._audio = self._audio[drop:]
             self._audio_off += drop
@@ -252,10 +290,9 @@ class StreamingDetector:
         (:meth:`_round_env`): they are complete once the round's audio is in, in batch and
         streaming alike.
         """
-        seg_lo = max(0, (hi - self._n_period) // self.mf.hop_dec - self._floor_start)
-        seg_hi = min(self._floor.shape[1], hi // self.mf.hop_dec + 1 - self._floor_start,
-                     self._grid_cap // self.mf.hop_dec + 1 - self._floor_start)
-        return float(self._floor[j, seg_lo:seg_hi].max()) if seg_hi > seg_lo else 0.0
+        seg_lo = max(self._floor_start, (hi - self._n_period) // self.mf.hop_dec)
+        seg_hi = min(self._n_grid, hi // self.mf.hop_dec + 1, self._grid_cap // self.mf.hop_dec + 1)
+        return max((float(self._grid_segment(s)[1][j]) for s in range(seg_lo, seg_hi)), default=0.0)
 
     # ------------------------------------------------------------------ association
     def _advance(self) -> list[Arrival]:
@@ -275,7 +312,7 @@ class StreamingDetector:
                 break
             if finished and min(lo for lo, _ in windows) >= self._env_end:
                 break  # this round is past the end of the recording
-            out += self._process_round(self._next_k, windows)  # (sets the next round's windows)
+            out += self._process_round(self._next_k, windows, need)  # (sets the next round's windows)
         return out
 
     def _acquire(self, finished: bool) -> bool:
@@ -283,11 +320,10 @@ class StreamingDetector:
         cfg = self.cfg
         span = cfg.acquisition_periods * self._n_period
         while True:
-            lo = self._acq_start - self._env_start
             avail = self._env_end - self._acq_start
             if avail < span and not (finished and avail > self._n_period):
                 return False
-            env = np.abs(self._env[:, lo:lo + min(span, avail)]) ** 2
+            env = np.abs(self._grid(self._acq_start, self._acq_start + min(span, avail))) ** 2
             t0 = self._acq_start * self._dt
             phase_s, folded = fold_phases(env, t0, self._dt, self.period_s)
             floor = np.median(folded, axis=1)
@@ -337,7 +373,7 @@ class StreamingDetector:
         for tr, (_, hi) in zip(self._tracks, windows):
             n = hi + self._ahead
             if tr is not None and tr.k == k - 1:
-                n = min(n, int(np.ceil((tr.predict(k) + la) / self._dt)) + 1)
+                n = min(n, math.ceil((tr.predict(k) + la) / self._dt) + 1)
             need.append(n)
         return max(need)
 
@@ -353,105 +389,64 @@ class StreamingDetector:
             else:
                 c = tr.predict(k)
                 hw = min(self._hw0 + cfg.search_growth_s * max(0, k - tr.k - 1), self._spread)
-            out.append((int(np.floor((c - hw) / self._dt)), int(np.ceil((c + hw) / self._dt)) + 1))
+            out.append((math.floor((c - hw) / self._dt), math.ceil((c + hw) / self._dt) + 1))
         return out
 
-    def _pick_steps(self, j: int, k: int, lo: int, hi: int, region: np.ndarray, bound: np.ndarray, origin: int,
-                    level: float):
-        """Pick speaker ``j``'s first path in window [lo, hi) of ``region`` (lag ``origin`` at index 0).
+    def _pick(self, js: list[int], k: int, spans: list[tuple[int, int]], region: np.ndarray, zreg: np.ndarray,
+              bound: np.ndarray, origin: int, level: float) -> list[tuple]:
+        """First-path picks of speakers ``js`` in their windows ``spans[j]`` of ``region`` (lag ``origin`` at index 0).
 
-        A generator (see :func:`frontend.picking.first_path_steps`): it may yield the peaks
-        to remove (CLEAN) and expects the residual envelope back (:meth:`_run_picks`).
-        ``level``: the loudest recent pick's power (0: none yet). Returns
-        (Pick or None, jump, floor): ``jump`` when the pick is a direct path earlier than the
-        track; ``floor`` = (median floor, level used) or None when no floor was needed.
+        ``level``: the loudest recent pick's power (0: none yet). Returns per speaker (Pick or None,
+        jump, floor): ``jump`` when the pick is a direct path earlier than the track; ``floor`` =
+        (median floor, level used) or None when no floor was needed (:class:`frontend.picking.FirstPathPicker`).
         """
-        cfg, tr = self.cfg, self._tracks[j]
-        n = region.shape[1]
-        lo, hi = max(lo, 1), min(hi, n - 1)
-        if hi <= lo:
-            return None, False, None
-        # noise floor: median envelope power just before the window, where this speaker's own
-        # reverberation has not started (the period median would count it as noise)
-        pre = region[j, max(0, lo - self._n_pre):lo]
-        median = kernels.median(pre) if len(pre) >= 16 else self._noise_floor(j, origin + lo, origin + hi)
-        # on noise-free input, the floor is bounded by the dynamic range below the loudest recent arrival
-        level = level or float(region[:, lo:hi].max())
-        floor = max(median, level * 10 ** (-DYNAMIC_RANGE_DB / 10))
-        if floor <= 0:
-            return None, False, (median, level)
-        thr = cfg.threshold_db + (cfg.reacquire_extra_db if tr is None else 0.0)
-        expect = None
-        if tr is not None:
-            p = tr.predict(k) / self._dt - origin
-            expect = (int(np.floor(p - self._track_hw)), int(np.ceil(p + self._track_hw)) + 1)
-        pick = yield from first_path_steps(region[j], lo, hi, floor, bound[j], self.mf.sidelobe[j], self._lookback,
-                                           thr, cfg.first_path_rel_db, cfg.sidelobe_margin_db, expect,
-                                           cfg.track_threshold_db, clean=cfg.clean_paths > 0,
-                                           clean_margin_db=cfg.clean_margin_db, clean_paths=cfg.clean_paths)
-        if pick is None or tr is None:
-            return pick, False, (median, level)
-        late = (pick.index + origin) * self._dt - tr.predict(k)
-        gate = cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1)
-        if late > gate:
-            log.debug("round %d speaker %d: pick %.2f ms after the prediction, dropped", k, j, late * 1e3)
-            return None, False, (median, level)  # a reflection: the direct path was missed
-        return pick, late < -gate, (median, level)
+        cfg, n = self.cfg, region.shape[1]
+        lo, hi, median, pred, gate = [], [], [], [], []
+        for j in js:
+            lo_j, hi_j = spans[j]
+            lo.append(lo_j)
+            hi.append(hi_j)
+            # noise floor: median envelope power just before the window, where this speaker's own reverberation
+            # has not started (the period median would count it as noise); the grid's floors where too few lags
+            lo_j, hi_j = max(lo_j, 1), min(hi_j, n - 1)
+            few = hi_j > lo_j and min(lo_j, self._n_pre) < 16
+            median.append(self._noise_floor(j, origin + lo_j, origin + hi_j) if few else np.nan)
+            tr = self._tracks[j]
+            pred.append(np.nan if tr is None else tr.predict(k))
+            gate.append(0.0 if tr is None else cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1))
+        return self._picker.pick(js, region, zreg, bound, lo, hi, median, level, pred, gate, origin)
 
-    def _run_picks(self, steps: dict, region: np.ndarray, zreg: np.ndarray) -> dict:
-        """Run :meth:`_pick_steps` generators (speaker -> generator) to the end; their CLEAN fits in one batch."""
-        done, asked = {}, {}
-        for j, g in steps.items():
-            try:
-                asked[j] = next(g)
-            except StopIteration as end:
-                done[j] = end.value
-        while asked:
-            js = list(asked)
-            fits = self.mf.fit_paths_many(js, zreg[js], [asked[j] for j in js])
-            again = {}
-            for j, (tau, amp) in zip(js, fits):
-                # the residual envelope with the fitted paths removed, where earlier peaks are searched
-                peaks = asked[j]
-                lo_c, hi_c = max(0, min(peaks) - self._lookback - 2), min(region.shape[1], max(peaks) + 2)
-                res = self.mf.residual_power(j, region[j], zreg[j], tau, amp, lo_c, hi_c)
-                try:
-                    again[j] = steps[j].send(res)
-                except StopIteration as end:
-                    done[j] = end.value
-            asked = again
-        return done
-
-    def _process_round(self, k: int, windows: list[tuple[int, int]]) -> list[Arrival]:
+    def _process_round(self, k: int, windows: list[tuple[int, int]], need: int) -> list[Arrival]:
+        """Process round ``k``: its windows (:meth:`_windows`), the envelope needed up to ``need`` (:meth:`_need`)."""
         cfg = self.cfg
         mf = self.mf
         base = self._env_start
-        need = self._need(k, windows)
         self._grid_cap = self._round_segment(need)  # (see _noise_floor)
         end = (need if self._valid_end is None else min(need, self._valid_end)) - base
         lo_all = max(0, min(lo for lo, _ in windows) - self._lookback - self._n_pre - mf.n_chirp_dec - 2 - base)
         hi_all = end
         zreg = self._round_env(base + lo_all, base + hi_all, need)
         region = zreg.real ** 2 + zreg.imag ** 2
-        # cross-talk bound: other speakers' envelope (max over a chirp length) times their leakage into us
-        bound = kernels.crosstalk_bound(region, self._leak, mf.n_chirp_dec)
+        origin = base + lo_all
+        spans = [(lo - origin, hi - origin) for lo, hi in windows]
+        # cross-talk bound: other speakers' envelope (max over a chirp length) times their leakage into us,
+        # where the picks look (each window and the lookback before it)
+        bound = kernels.crosstalk_bound(region, self._leak, mf.n_chirp_dec,
+                                        np.array([lo - self._lookback for lo, _ in spans], dtype=np.int64),
+                                        np.array([hi for _, hi in spans], dtype=np.int64))
         # 1. first-path pick per speaker, gated against the track
         # (all speakers at once with the level before the round; a speaker whose floor the level raised
         # by an earlier speaker's pick changes is picked again -- only on noise-free input)
-        origin = base + lo_all
-        spans = [(lo - origin, hi - origin) for lo, hi in windows]
         level0 = self._level
-        batch = self._run_picks({j: self._pick_steps(j, k, lo, hi, region, bound, origin, level0)
-                                 for j, (lo, hi) in enumerate(spans)}, region, zreg)
+        batch = self._pick(list(range(self.n_speakers)), k, spans, region, zreg, bound, origin, level0)
         dyn = 10 ** (-DYNAMIC_RANGE_DB / 10)
         picks: dict[int, tuple] = {}
-        for j, (lo, hi) in enumerate(spans):
+        for j in range(self.n_speakers):
             pick, jump, used = batch[j]
             if used is not None and self._level != level0:
                 median, level = used
                 if max(median, (self._level or level) * dyn) != max(median, level * dyn):
-                    pick, jump, _ = self._run_picks({j: self._pick_steps(j, k, lo, hi, region, bound, origin,
-                                                                         self._level)}, region, zreg)[j]
+                    pick, jump, _ = self._pick([j], k, spans, region, zreg, bound, origin, self._level)[0]
             if pick is None:
                 self._misses[j] += 1
                 if self._tracks[j] is not None and self._misses[j] >= cfg.lost_after_rounds:
@@ -465,35 +460,16 @@ class StreamingDetector:
             for j in picks:
                 self._misses[j] += 1
             picks = {}
-        # 2. sub-sample timing: joint fit of each first path with its strongest later paths
-        negligible = 10 ** (cfg.negligible_db / 10)
-        peaks = {}
-        for j, (pick, _) in picks.items():
-            peaks[j] = [pick.index]
-            if cfg.multipath_fit:
-                # only the later paths whose main lobe or side lobes reach the first path matter
-                p1 = region[j, pick.index]
-                for q in pick.later[:cfg.multipath_max_paths - 1]:
-                    if region[j, q] * mf.sidelobe[j, min(q - pick.index, mf.sidelobe.shape[1] - 1)] > negligible * p1:
-                        peaks[j].append(q)
+        # 2. sub-sample timing: joint fit of each first path with its strongest later paths, and
+        # 3. the neighbours' fitted paths leaking through each filter removed (cross-talk), fit again
         paths = {}
         if picks:  # all speakers in one call
             js = list(picks)
-            paths = dict(zip(js, mf.fit_paths_many(js, zreg[js], [peaks[j] for j in js],
-                                                   leading_edge=cfg.leading_edge)))
-        # 3. remove the neighbours' fitted paths leaking through each filter (cross-talk), fit again
-        for _ in range(cfg.crosstalk_iterations if len(paths) > 1 else 0):
-            # only where a neighbour is loud and near enough (within a chirp) to bias the first path
-            js = list(paths)
-            first = np.rint([paths[j][0][0] for j in js]).astype(np.int64)
-            loud = kernels.crosstalk_refit(region, np.array(js, dtype=np.int64), first, mf.cross_talk,
-                                           mf.n_chirp_dec, negligible)
-            refit = [j for j, yes in zip(js, loud) if yes]
-            if refit:
-                cleaned = mf.cancel_cross_talk_many(refit, zreg[refit], paths, base + lo_all)
-                fits = mf.fit_paths_many(refit, cleaned, [[int(round(t)) for t in paths[j][0]] for j in refit],
-                                         start=[paths[j][0] for j in refit], leading_edge=cfg.leading_edge)
-                paths = {**paths, **dict(zip(refit, fits))}
+            paths = mf.fit_first_paths(js, region, zreg, [picks[j][0].index for j in js],
+                                       [picks[j][0].later for j in js],
+                                       cfg.multipath_max_paths if cfg.multipath_fit else 1,
+                                       10 ** (cfg.negligible_db / 10), cfg.crosstalk_iterations, base + lo_all,
+                                       cfg.leading_edge)
         self._level *= 0.99  # the level forgets over ~100 rounds
         # 4. a reflection inside the first path's main lobe: fit two paths there, keep the earlier
         if cfg.split_gain_db is not None:
@@ -551,7 +527,7 @@ class StreamingDetector:
         nxt = self._windows(k + 1)
         self._cached = (k + 1, nxt, self._need(k + 1, nxt))
         keep = min(lo for lo, _ in nxt) - self._lookback - self._n_pre - mf.n_chirp_dec - self._n_period - 4
-        self._trim(min(max(self._env_start, keep), self._env_start + self._env.shape[1]))
+        self._trim(min(max(self._env_start, keep), self._n_grid * self.mf.hop_dec))
         if out:
             self.rounds_reported += 1
         return out

@@ -36,6 +36,8 @@ PROMPT_TOL_S = 0.0005
 BATCH_TOL_S = 1e-12
 #: range accuracy at 20 dB in-band SNR (per-chirp band), median, m
 NOISY_MEDIAN_M = 0.005
+#: audio the streaming detector keeps (a period, the acquisition and FFT margins), at most, s
+KEPT_AUDIO_S = 1.0
 #: noise-free two-path fit, 2 ms apart: each delay (s) and the amplitude ratio (relative)
 TWO_PATH_TOL_S = 1e-6
 TWO_PATH_AMP_TOL = 0.01
@@ -113,6 +115,38 @@ def test_batched_fits_equal_one_speaker_at_a_time():
         assert not np.allclose(one, z[j])  # the neighbours' leakage was removed
 
 
+def test_round_fit_equals_its_steps():
+    """fit_first_paths (one compiled call) = multi-path fits, cross-talk cancellation and fits again, step by step."""
+    mf = MatchedFilterBank(CHIRPS, FS_HZ)
+    # the four chirps overlap in time (2.5 ms apart, 10 ms long): each filter sees its neighbours' leakage
+    truth = np.array([0.0101, 0.0127, 0.0150, 0.0176]) + np.array([0.13, 0.71, 0.42, 0.05]) / FS_HZ
+    x = recording(CHIRPS, FS_HZ, truth[None, :], 0.2, echoes=[[(0.002, 1.5), (0.0045, 0.9)]] * 4)
+    z = mf.baseband(x[:mf.nfft])
+    env = z.real ** 2 + z.imag ** 2
+    first = [int(round(t * FS_HZ / mf.decim)) for t in truth]
+    later = [[int(round((t + d) * FS_HZ / mf.decim)) for d in (0.002, 0.0045)] for t in truth]
+    negligible = 1e-6
+    fused = mf.fit_first_paths([0, 1, 2, 3], env, z, first, later, 4, negligible, 1, 0)
+    # step by step: the later paths whose side lobes reach the first path, one fit per speaker ...
+    peaks = [[c] + [q for q in ql if env[j, q] * mf.sidelobe[j, min(q - c, mf.sidelobe.shape[1] - 1)]
+                    > negligible * env[j, c]] for j, (c, ql) in enumerate(zip(first, later))]
+    paths = {j: mf.fit_paths(j, z[j], peaks[j]) for j in range(4)}
+    # ... then every speaker with a loud neighbour within a chirp: the neighbours' paths removed, fitted again
+    reach, loud = mf.n_chirp_dec, []
+    for j in range(4):
+        c = int(np.rint(paths[j][0][0]))
+        if any(env[i, max(0, c - reach):c + reach + 1].max() * mf.cross_talk[i, j] > negligible * env[j, c]
+               for i in range(4) if i != j):
+            loud.append(j)
+    assert loud == [0, 1, 2, 3]
+    again = {j: mf.fit_paths(j, mf.cancel_cross_talk(j, z[j], paths), [int(round(t)) for t in paths[j][0]],
+                             start=paths[j][0]) for j in loud}
+    for j in range(4):
+        assert np.allclose(fused[j][0], again[j][0], rtol=0, atol=BATCH_TOL_S / mf.dt_s)
+        assert np.allclose(fused[j][1], again[j][1], rtol=1e-9, atol=0)
+        assert abs(fused[j][0][0] * mf.dt_s - truth[j]) < ECHO_TOL_S
+
+
 def test_two_path_fit_recovers_both_delays_and_amplitudes():
     """The compiled multi-path fit: a direct path and a 1.5x stronger reflection 2 ms later, noise-free."""
     mf = MatchedFilterBank(CHIRPS, FS_HZ)
@@ -132,7 +166,13 @@ def test_kernels_equal_their_numpy_definitions():
     env = rng.exponential(size=(4, 700)) ** 3
     leak = rng.uniform(0, 0.01, (4, 4)) * (1 - np.eye(4))
     near = scipy.ndimage.maximum_filter1d(env, 2 * 60 + 1, axis=1, mode="nearest")
-    assert np.array_equal(kernels.crosstalk_bound(env, leak, 60), (leak[:, :, None] * near[:, None, :]).max(axis=0))
+    full = (leak[:, :, None] * near[:, None, :]).max(axis=0)
+    assert np.array_equal(kernels.crosstalk_bound(env, leak, 60, np.zeros(4, np.int64), np.full(4, 700)), full)
+    # on part of the lags (per speaker): the same values there, 0 elsewhere
+    lo, hi = np.array([-5, 100, 250, 640]), np.array([90, 400, 260, 800])
+    part = kernels.crosstalk_bound(env, leak, 60, lo, hi)
+    inside = (np.arange(700) >= lo[:, None]) & (np.arange(700) < hi[:, None])
+    assert np.array_equal(part[inside], full[inside]) and not part[~inside].any()
     for n in (1, 2, 17, 240):
         x = np.round(rng.uniform(0, 5, n), 1)  # ties too
         assert kernels.median(x) == np.median(x)
@@ -204,6 +244,21 @@ def test_streaming_equals_batch(block):
     batch, stream = run(x), run(x, block=block)
     assert [(a.round, a.speaker) for a in batch] == [(a.round, a.speaker) for a in stream]
     assert np.max(np.abs(np.array([a.t_s for a in batch]) - [a.t_s for a in stream])) < STREAM_TOL_S
+
+
+def test_streaming_memory_is_bounded():
+    # the fixed grid's segments are correlated only where used (acquisition), the audio kept is short
+    truth = schedule(300)
+    x = recording(CHIRPS, FS_HZ, truth, 30.3)
+    det = StreamingDetector(CHIRPS, FS_HZ, period_s=PERIOD_S, first_s=0.1)
+    found, kept_s, segments = [], 0.0, 0
+    for s in range(0, len(x), 4096):
+        found += det.push(x[s:s + 4096])
+        kept_s, segments = max(kept_s, len(det._audio) / FS_HZ), max(segments, len(det._grid_z))
+    found += det.flush()
+    assert len(found) == 4 * 300 and np.max(np.abs(errors(found, truth))) < CLEAN_TOL_S
+    assert kept_s < KEPT_AUDIO_S
+    assert segments * det.mf.hop / FS_HZ < (det.cfg.acquisition_periods + 2) * PERIOD_S
 
 
 def test_streaming_reports_rounds_promptly():

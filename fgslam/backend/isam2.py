@@ -412,7 +412,9 @@ class Isam2Tracker:
         overshoot, so the one with the lowest error of the whole graph is
         returned, and they stop after ``FINAL_PATIENCE`` in a row that did not
         lower it (stopping at the first one left 2d-6spk-lat 2.5 cm from batch,
-        with three 0.87 cm). Fixed lag: up to ``final_iterations`` cycles of
+        with three 0.87 cm); the solver itself stays at the last iterate (up to
+        ``FINAL_PATIENCE`` steps past the best), where :meth:`refit_noise` and the
+        sigmas read it. Fixed lag: up to ``final_iterations`` cycles of
         ``relinearize_skip`` updates (the smoother checks for relinearisation once
         a cycle); its window's estimate is returned. A failed iteration keeps the
         last estimate.

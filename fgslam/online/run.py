@@ -140,6 +140,7 @@ def stream_rounds(ds: Dataset, source: Iterable[Block], fs_hz: float, session: O
     """
     stats = stats or OnlineStats()
     det = StreamingDetector(ds, fs_hz, sections["frontend"])
+    det.warm_up()  # the frontend's kernels compiled (or loaded) before the stream, not during its first rounds
     chirp_s = det.mf.n_chirp / fs_hz
     block_size = sections["online"].block_size
     expected = 0
