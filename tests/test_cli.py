@@ -53,6 +53,8 @@ def test_scenario_file_and_flags(tmp_path):
     (["simulate", "/tmp/x", "--scenario", "/nonexistent.toml"], "not found"),
     (["simulate", "/tmp/x", "--dimension", "5"], "invalid choice"),
     (["run"], "required: DATASET"),
+    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "online.block_size=0"],
+     "[online] block_size = 0, expected at least 64"),
 ])
 def test_bad_input_one_line_exit_2(args, expected):
     res = run_cli(*args)

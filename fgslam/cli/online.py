@@ -51,6 +51,9 @@ def add_parser(sub) -> None:
     p.add_argument("--no-odometry", action="store_true", help="do not feed odometry.csv")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="TOML run configuration ([frontend], [graph], [init], [isam2], [online] sections)")
+    p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override one configuration value (TOML syntax for the value); repeatable, "
+                        "e.g. --set isam2.lag_s=10")
     status = p.add_mutually_exclusive_group()
     status.add_argument("--status", dest="status", action="store_true", default=None,
                         help="show the status line even when stderr is not a terminal")
@@ -61,11 +64,14 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from fgslam.online.run import StatusLine, run_online
-    from fgslam.runner import load_run_config
+    from fgslam.cli.run import apply_overrides
+    from fgslam.config import read_toml
     from fgslam.online.source import SoundDeviceSource, load_description
+    from fgslam.runner import load_run_config
     from fgslam.tools.dataset import load_dataset
 
-    sections = load_run_config(args.config)
+    sections = load_run_config(apply_overrides(read_toml(args.config) if args.config else {}, args.overrides),
+                               args.config or "--set")
     listeners = []
     source = None
     if args.input is not None:
