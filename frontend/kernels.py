@@ -74,8 +74,13 @@ def _jit(f):
     try:
         return numba.njit(cache=True, nogil=True, error_model="numpy")(f)
     except RuntimeError as exc:  # "cannot cache function ...: no locator available": compile every run instead
-        log.warning("numba cache unavailable (%s); the frontend's kernels compile on every run", exc)
+        if not _uncached:
+            log.warning("numba cache unavailable (%s); the frontend's kernels compile on every run", exc)
+        _uncached.append(f.__name__)
         return numba.njit(nogil=True, error_model="numpy")(f)
+
+
+_uncached: list[str] = []  # kernels compiled without a disk cache (warned once)
 
 
 _settle_cache_dir()  # (read by numba when each kernel below is decorated)
@@ -766,7 +771,8 @@ def fit_first_paths(js, env, z, first, later, n_later, max_paths, negligible, si
             start = tau[r, :n].copy()
             tau[r] = 0.0
             amp[r] = 0j
-            _fit_path_set(cleaned[a], js[r], np.rint(start).astype(np.int64), start, 2, leading_edge, tab,
+            peaks = np.minimum(np.maximum(np.rint(start).astype(np.int64), 0), zr.shape[1] - 1)  # (L - 0.5 -> L)
+            _fit_path_set(cleaned[a], js[r], peaks, start, 2, leading_edge, tab,
                           half, step, lobe, table_v, table_t, tau[r], amp[r])
     return tau, amp, n_paths
 

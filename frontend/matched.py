@@ -395,17 +395,6 @@ class MatchedFilterBank:
         lag = np.asarray(lag_dec, dtype=np.float64)
         return kernels.template_at(tab, lag.ravel(), self._tab_half, self._tab_step).reshape(lag.shape)
 
-    def residual_power(self, j: int, env: np.ndarray, z: np.ndarray, tau: np.ndarray, amp: np.ndarray,
-                       lo: int, hi: int) -> np.ndarray:
-        """Envelope power of speaker ``j`` with its paths ``(tau, amp)`` removed on lags ``[lo, hi)``.
-
-        ``env`` (L,) is ``|z|^2``, returned (copied) outside ``[lo, hi)``; ``tau`` in decimated samples,
-        indices into ``z`` (L,).
-        """
-        return kernels.residual_power(env, z, self._ctab[j], np.asarray(tau, dtype=np.float64),
-                                      np.asarray(amp, dtype=np.complex128), int(lo), int(hi), self._tab_half,
-                                      self._tab_step)
-
     def refine(self, j: int, env: np.ndarray, i: int) -> float:
         """Sub-sample offset (decimated samples, in [-0.5, 0.5]) of the peak at ``env[i]``.
 

@@ -56,11 +56,6 @@ class Pick(NamedTuple):
     floor: float
 
 
-def local_maxima(env: np.ndarray, lo: int, hi: int) -> np.ndarray:
-    """Indices ``i`` in ``[max(lo, 1), min(hi, len - 1))`` with ``env[i-1] <= env[i] > env[i+1]``."""
-    return kernels.local_maxima(env, int(lo), int(hi))
-
-
 class FirstPathPicker:
     """First-path picking of every speaker of a round in one compiled call (:func:`frontend.kernels.pick_first_paths`).
 

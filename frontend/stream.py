@@ -138,6 +138,7 @@ class StreamingDetector:
         self.peak_abs = 0.0
         # association state
         self._acq_start = 0
+        self._acq_last: int | None = None  # the span start of the last successful acquisition
         self._tracks: list[Track | None] = [None] * self.n_speakers
         self._misses = [0] * self.n_speakers  # rounds missed in a row
         self._pending: list[tuple[int, float] | None] = [None] * self.n_speakers  # unconfirmed jump
@@ -341,6 +342,7 @@ class StreamingDetector:
                 return False
             self._acq_start += self._n_period
             self._trim(self._acq_start - self._n_period)
+        self._acq_last = self._acq_start
         start_phase, offset_s = round_start_phase(phase_s[peak_bin[ok]], self.period_s)
         # first round: the earliest whose latest acquired window reaches into the span
         reach = offset_s.max() + self._hw0
@@ -520,7 +522,10 @@ class StreamingDetector:
         if all(tr is None for tr in self._tracks):
             # every speaker lost: acquire again from here, continuing the round count
             self._next_k = None
-            self._acq_start = max(self._env_start, min(hi for _, hi in windows) - self._n_period)
+            # (and at least a period after the last acquisition's span: rounds of a re-acquisition can fall
+            # before the chirps it found, and when those are lost again the same span would be found forever)
+            self._acq_start = max(self._env_start, min(hi for _, hi in windows) - self._n_period,
+                                  self._acq_last + self._n_period)
             self._cached = None
             return out
         self._next_k = k + 1

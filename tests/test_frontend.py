@@ -6,6 +6,8 @@ fractional delays (applied in the frequency domain), optional echoes and noise.
 
 from __future__ import annotations
 
+import signal
+
 import numpy as np
 import pytest
 import scipy.ndimage
@@ -244,6 +246,32 @@ def test_streaming_equals_batch(block):
     batch, stream = run(x), run(x, block=block)
     assert [(a.round, a.speaker) for a in batch] == [(a.round, a.speaker) for a in stream]
     assert np.max(np.abs(np.array([a.t_s for a in batch]) - [a.t_s for a in stream])) < STREAM_TOL_S
+
+
+@pytest.mark.parametrize("lost_after_rounds", [1, 2])
+def test_reacquisition_after_silence_moves_on(lost_after_rounds):
+    # silent rounds 40-59 and from 100 on, but 110-114: every track is lost, and a re-acquisition whose first
+    # rounds fall in silence is lost again at once; it must move on (it used to find the same span forever)
+    truth = schedule(120)
+    truth[40:60] = np.nan
+    truth[100:110] = np.nan
+    truth[115:] = np.nan
+    x = recording(CHIRPS, FS_HZ, truth, 12.3, echoes=[[(0.002, 0.7)]] * 4, noise_std=1e-3, seed=5)
+
+    def hung(signum, frame):
+        raise AssertionError("the detector did not finish within 60 s (re-acquisition loop)")
+
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(60)
+    try:
+        found = run(x, cfg=FrontendConfig(lost_after_rounds=lost_after_rounds))
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    err = as_table(found)
+    k = np.array([r for r, _ in err])
+    assert set(range(60, 100)) <= set(k.tolist())  # tracking resumed after the first gap
+    assert np.max(np.abs(errors([a for a in found if a.round < 100], truth))) < ECHO_TOL_S
 
 
 def test_streaming_memory_is_bounded():
