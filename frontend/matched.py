@@ -292,10 +292,22 @@ class MatchedFilterBank:
         js : list of int
             Speakers with a first path (rows of ``env`` and ``z``).
         env, z : ndarray, (S, L)
-            Envelope power and complex baseband correlation of every speaker; ``z[:, 0]`` at
-            decimated stream lag ``origin``.
+            Envelope power and complex baseband correlation of every speaker.
         first : list of int
-            First-path lags (indices into ``z``); ``later`` their later peaks.
+            First-path lags (indices into ``z``), one per speaker of ``js``.
+        later : list of list of int
+            Each first path's later peaks (lags), strongest first.
+        max_paths : int
+            Paths in a joint fit, the first path included.
+        negligible : float
+            Power ratio below which a later path's side lobe (or a neighbour's leakage) at the
+            first path is left out.
+        crosstalk_iterations : int
+            Rounds of cross-talk cancellation and refit (0: none).
+        origin : int
+            Decimated stream lag of ``z[:, 0]``.
+        leading_edge : bool
+            Final first-path delay from the rising half of its main lobe.
 
         Returns
         -------

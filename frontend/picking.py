@@ -107,6 +107,8 @@ class FirstPathPicker:
         pred_s : list of float
             Each speaker's predicted arrival (lag ``origin`` at 0 s), NaN when not tracked:
             lowers the CFAR bound near it; a pick later than it by over ``gate_s`` is dropped.
+        gate_s : list of float
+            Each speaker's late gate, s (the reflection bound after its prediction).
         origin : int
             Decimated stream lag of ``env[:, 0]``.
 
