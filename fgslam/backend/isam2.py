@@ -653,17 +653,17 @@ class Isam2Tracker:
                                 lambda: gtsam.IncrementalFixedLagSmoother(self.lag_s, self.params),
                                 self._timestamps(values, last))
         # rounds already past the lag leave at once, with the values they came with
-        t = self._stamps(last + 1)
+        t = self._stamps(slice(0, last + 1))
         self.frozen = int(np.searchsorted(t, t[-1] - self.lag_s, side="left"))
 
-    def _stamps(self, n: int) -> np.ndarray:
-        """Smoother times of rounds [0, n): their pose time, rounded up to the end of its
-        ``marginalize_every_s`` chunk, so rounds leave the window a chunk at a time, s (n,).
+    def _stamps(self, rounds: slice | np.ndarray) -> np.ndarray:
+        """Smoother times of ``rounds`` (a slice or indices): their pose time, rounded up to the end of its
+        ``marginalize_every_s`` chunk, so rounds leave the window a chunk at a time, s.
 
         Making old rounds leaves of the Bayes tree re-eliminates the whole window: once a chunk, not once a
         round.
         """
-        t = self.problem.rounds.t_s[:n]
+        t = self.problem.rounds.t_s[rounds]
         c = min(self.acfg.marginalize_every_s, 0.5 * self.lag_s)
         if c <= 0:
             return t
@@ -673,13 +673,15 @@ class Isam2Tracker:
     def _timestamps(self, values: gtsam.Values, i: int) -> dict[int, float]:
         """Smoother time of each new key (its round's); speakers and latencies: that of round ``i``."""
         problem = self.problem
-        t = self._stamps(i + 1)
-        latest = float(t[i])
-        out = {}
-        for key in values.keys():
+        keys = list(values.keys())
+        rounds = []  # each key's round
+        for key in keys:
             sym = gtsam.Symbol(key)
             c, idx = chr(sym.chr()), sym.index()
-            out[key] = latest if c in "ld" else float(t[0 if c == "s" else idx // problem.J if c == "c" else idx])
+            rounds.append(i if c in "ld" else 0 if c == "s" else idx // problem.J if c == "c" else idx)
+        t = self._stamps(np.array(rounds + [i], dtype=np.int64))
+        latest = float(t[-1])
+        out = {key: float(tk) for key, tk in zip(keys, t)}
         for j in np.nonzero(problem.active)[0]:
             out[L(int(j))] = latest
         for j in np.nonzero(problem.latency_free)[0]:
@@ -693,8 +695,8 @@ class Isam2Tracker:
             return list(self.isam.update(g, v, remove).getNewFactorsIndices())
         # rounds leaving the window: keep their last estimate (they are marginalised in this update); the
         # first round that stays is read now too, as the marginalisation disturbs its neighbour's estimate
-        t = self._stamps(i + 1)
-        first_kept = int(np.searchsorted(t, t[i] - self.lag_s, side="left"))
+        t = self._stamps(slice(self.frozen, i + 1))  # (rounds before frozen have left already)
+        first_kept = self.frozen + int(np.searchsorted(t, t[-1] - self.lag_s, side="left"))
         upto = min(first_kept + 1, i) if first_kept > self.frozen else self.frozen
         for m in range(self.frozen, upto):
             self.read_round(st, m)
@@ -705,15 +707,18 @@ class Isam2Tracker:
     # ------------------------------------------------------------------ reading the estimate
     def read_round(self, st: State, i: int) -> None:
         """Pose and emission offset of round ``i`` from the solver into ``st``."""
+        pose = (self.isam.calculateEstimatePose2 if self.problem.d == 2 else self.isam.calculateEstimatePose3)(X(i))
+        self._store(st, i, pose, self.isam.calculateEstimateDouble(B(i)))
+
+    def _store(self, st: State, i: int, pose, bias_m: float) -> None:
+        """Round ``i``'s pose (Pose2 / Pose3) and emission offset (m) into ``st``."""
         if self.problem.d == 2:
-            p = self.isam.calculateEstimatePose2(X(i))
-            st.position_m[i] = (p.x(), p.y())
-            st.yaw_rad[i] = p.theta()
+            st.position_m[i] = (pose.x(), pose.y())
+            st.yaw_rad[i] = pose.theta()
         else:
-            p = self.isam.calculateEstimatePose3(X(i))
-            st.position_m[i] = p.translation()
-            st.yaw_rad[i] = p.rotation().yaw()
-        st.bias_m[i] = self.isam.calculateEstimateDouble(B(i))
+            st.position_m[i] = pose.translation()
+            st.yaw_rad[i] = pose.rotation().yaw()
+        st.bias_m[i] = bias_m
 
     def _read_new(self, st: State, i: int, v: gtsam.Values) -> None:
         """Pose and emission offset of round ``i``, just added with the values ``v``, into ``st``.
@@ -734,15 +739,8 @@ class Isam2Tracker:
         except RuntimeError:  # a clique marginal that does not eliminate: iSAM2's own estimate
             self.read_round(st, i)
             return
-        if self.problem.d == 2:
-            p = v.atPose2(X(i)).retract(dx)
-            st.position_m[i] = (p.x(), p.y())
-            st.yaw_rad[i] = p.theta()
-        else:
-            p = v.atPose3(X(i)).retract(dx)
-            st.position_m[i] = p.translation()
-            st.yaw_rad[i] = p.rotation().yaw()
-        st.bias_m[i] = v.atDouble(B(i)) + db
+        pose = (v.atPose2 if self.problem.d == 2 else v.atPose3)(X(i)).retract(dx)
+        self._store(st, i, pose, v.atDouble(B(i)) + db)
 
     def current(self, st: State, n: int) -> gtsam.Values:
         """The estimate of rounds [0, n) and the globals: the solver's, plus the frozen rounds from ``st``."""
