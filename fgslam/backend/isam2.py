@@ -38,6 +38,7 @@ from gtsam.symbol_shorthand import B, D, L, S, X
 
 from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
+from fgslam.backend.measurements import Columns
 from fgslam.backend.optimize import largest_change, levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
 
@@ -224,7 +225,7 @@ class Isam2Tracker:
         #: every round's arrival factors: their indices in the solver and in graph_all (for :meth:`refit_noise`)
         self._arrival_idx: dict[int, tuple[list[int], list[int]]] = {}
         #: buffers with room for more rounds behind the round arrays of ``st`` (:meth:`_grown`)
-        self._room: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._room = Columns()
 
     # ------------------------------------------------------------------ the loop
     def bootstrap(self, st: State, n: int) -> None:
@@ -325,26 +326,22 @@ class Isam2Tracker:
     def _grown(self, n: int) -> State:
         """:func:`grow` of the latest estimate to ``n`` rounds, a new state, without copying every round.
 
-        Its round arrays are the first ``n`` rows of buffers with room (doubled
-        when full), shared with the latest estimate's; :func:`grow` copied them
+        Its round arrays are the first ``n`` rows of buffers with room
+        (:class:`~fgslam.backend.measurements.Columns`), shared with the latest estimate's; :func:`grow` copied them
         all, every round. So ``self.st`` is live: the next :meth:`add_round`
         writes its new row and, with a fixed lag, the rows of rounds leaving the
         window (their last estimate) into the arrays an earlier ``self.st``
         shares; copy a state to keep it.
         """
-        st, room = self.st, self._room
+        st, cols = self.st, self._room
         k = len(st.bias_m)
-        arrays = (st.position_m, st.yaw_rad, st.bias_m)
         if n <= k:
             return st.copy()
-        ours = room is not None and all(a.base is b and a.__array_interface__["data"][0]
-                                        == b.__array_interface__["data"][0] for a, b in zip(arrays, room))
-        if not ours or n > len(room[0]):  # a state from elsewhere (bootstrap, re-solve), or full: new room
-            room = tuple(np.zeros((max(2 * n, 1024),) + a.shape[1:]) for a in arrays)
-            for a, b in zip(arrays, room):
-                b[:k] = a
-            self._room = room
-        return State(room[0][:n], room[1][:n], st.speakers_m, room[2][:n], st.latency_m)
+        arrays = {"position_m": st.position_m, "yaw_rad": st.yaw_rad, "bias_m": st.bias_m}
+        if not all(cols.holds(name, a) for name, a in arrays.items()):
+            cols.reset()  # a state from elsewhere (bootstrap, re-solve): its rows are taken over
+        new = {name: cols.append(name, a, np.zeros((n - k,) + a.shape[1:])) for name, a in arrays.items()}
+        return State(new["position_m"], new["yaw_rad"], st.speakers_m, new["bias_m"], st.latency_m)
 
     def _push(self, g: gtsam.NonlinearFactorGraph, n_new: int, refresh: bool) -> None:
         """Round i's factors (the first ``n_new`` of ``g``) into graph_all, the refreshed ones in place."""

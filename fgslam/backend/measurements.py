@@ -153,3 +153,43 @@ def subset(rounds: Rounds, n: int) -> Rounds:
                   odo_yaw_rad=None if rounds.odo_yaw_rad is None else rounds.odo_yaw_rad[:n],
                   sensor_offset_m=rounds.sensor_offset_m[m], n_speakers=rounds.n_speakers,
                   dimension=rounds.dimension, snr_db=None if rounds.snr_db is None else rounds.snr_db[m])
+
+
+class Columns:
+    """Arrays that only grow at their end, with room to grow: appending costs the rows appended.
+
+    :meth:`append` returns a view of the rows so far; writes into it land in the
+    buffer (the backend writes sensor offsets in place). Used for the rounds of
+    the online problem and the states of the iSAM2 tracker.
+    """
+
+    def __init__(self) -> None:
+        self.buf: dict[str, np.ndarray] = {}
+        self.n: dict[str, int] = {}
+
+    def holds(self, name: str, a: np.ndarray) -> bool:
+        """``a`` is a view of the rows of buffer ``name`` (as :meth:`append` returned it)."""
+        return name in self.buf and a.base is self.buf[name]
+
+    def reset(self) -> None:
+        """Forget every buffer: the next :meth:`append` of each takes its ``first`` over again."""
+        self.buf.clear()
+        self.n.clear()
+
+    def append(self, name: str, first: np.ndarray, more: np.ndarray) -> np.ndarray:
+        """``first`` (the array so far, (N, ...), taken over on the first call) followed by ``more`` (M, ...).
+
+        Returns a view of the (N + M, ...) rows in the buffer. A view taken before
+        a later call that reallocates stays on the old buffer: writes into it
+        are lost, so keep only the latest.
+        """
+        if name not in self.buf:
+            self.buf[name], self.n[name] = np.array(first), len(first)
+        buf, n = self.buf[name], self.n[name]
+        if n + len(more) > len(buf):  # double the room: amortised, no copy of every row each round
+            grown = np.empty((max(2 * len(buf), n + len(more)),) + buf.shape[1:], buf.dtype)
+            grown[:n] = buf[:n]
+            self.buf[name] = buf = grown
+        buf[n:n + len(more)] = more
+        self.n[name] = n + len(more)
+        return buf[:n + len(more)]

@@ -39,7 +39,7 @@ import numpy as np
 from fgslam.backend.graph import GraphConfig, Problem
 from fgslam.backend.init import InitConfig
 from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window
-from fgslam.backend.measurements import Rounds, build_rounds
+from fgslam.backend.measurements import Columns, Rounds, build_rounds
 from fgslam.backend.solve import batch_refine, estimate_from_state, marginals, round_ordering
 from fgslam.errors import ConfigError, SolverError
 from fgslam.estimate import Estimate
@@ -94,36 +94,6 @@ def concat_rounds(a: Rounds, b: Rounds) -> Rounds:
                   odo_yaw_rad=cat(a.odo_yaw_rad, b.odo_yaw_rad),
                   sensor_offset_m=cat(a.sensor_offset_m, b.sensor_offset_m), n_speakers=a.n_speakers,
                   dimension=a.dimension, snr_db=cat(a.snr_db, b.snr_db))
-
-
-class Columns:
-    """Arrays that only grow at their end, with room to grow: appending costs the rows appended.
-
-    :meth:`append` returns a view of the rows so far; writes into it land in the
-    buffer (the backend writes sensor offsets in place).
-    """
-
-    def __init__(self) -> None:
-        self.buf: dict[str, np.ndarray] = {}
-        self.n: dict[str, int] = {}
-
-    def append(self, name: str, first: np.ndarray, more: np.ndarray) -> np.ndarray:
-        """``first`` (the array so far, (N, ...), taken over on the first call) followed by ``more`` (M, ...).
-
-        Returns a view of the (N + M, ...) rows in the buffer. A view taken before
-        a later call that reallocates stays on the old buffer: writes into it
-        are lost, so keep only the latest.
-        """
-        if name not in self.buf:
-            self.buf[name], self.n[name] = np.array(first), len(first)
-        buf, n = self.buf[name], self.n[name]
-        if n + len(more) > len(buf):  # double the room: amortised, no copy of every row each round
-            grown = np.empty((max(2 * len(buf), n + len(more)),) + buf.shape[1:], buf.dtype)
-            grown[:n] = buf[:n]
-            self.buf[name] = buf = grown
-        buf[n:n + len(more)] = more
-        self.n[name] = n + len(more)
-        return buf[:n + len(more)]
 
 
 class GrowingProblem(Problem):
