@@ -39,6 +39,7 @@ from gtsam.symbol_shorthand import B, D, L, S, X
 from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
 from fgslam.backend.measurements import Columns
+from fgslam.backend.mirror import resolve_mirrors, warn_ambiguous
 from fgslam.backend.optimize import largest_change, levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
 
@@ -54,6 +55,9 @@ STALE_LINEARIZATION_M = 0.01
 CONVERGED_M = 1e-3
 #: full iSAM2: the final iterations stop after this many in a row that did not lower the error (the best is kept)
 FINAL_PATIENCE = 3
+#: the unknown speakers' mirror check (:func:`~fgslam.backend.mirror.resolve_mirrors`) runs this many seconds
+#: of rounds after the bootstrap, then each time the recording has doubled, and at the finish
+MIRROR_CHECK_S = 10.0
 TIE_SIGMA_M = 1e-5  #: sigma of the equality between a speaker's (or latency's) variables of consecutive segments
 
 
@@ -214,6 +218,9 @@ class Isam2Tracker:
         #: the within-round motion from the track, always counts)
         self.refit_passes = 0
         self.final_iterations_run = 0  # iterations (fixed lag: cycles) run by :meth:`finish`
+        self.mirror_moves = 0  # speakers moved to the mirror side of the path (:meth:`_check_mirrors`)
+        self._mirror_next_s = np.inf  # round time of the next mirror check, s
+        self.mirror_info: dict = {}  # the finish's check: ``mirror_ambiguous``
         self.frozen = 0  # rounds [0, frozen) read for the last time (marginalised, or about to be)
         #: speaker segments (full iSAM2 only): segment c > 0 holds L(c*J + j) and D(c*J + j) for L(j), D(j)
         self.segment_rounds = acfg.segment_rounds if self.lag_s <= 0 else 0
@@ -248,6 +255,7 @@ class Isam2Tracker:
         self.graph_all = graph
         self.n_rounds = self.bootstrap_rounds = n
         self.frozen = 0
+        self._mirror_next_s = float(problem.rounds.t_s[n - 1]) + MIRROR_CHECK_S
         self._start(graph, values, lambda: problem.weak_priors(self.st, n, 10.0))
         self._arrival_idx = {}
         for k in range(graph.size()):  # a fresh solver numbers the factors as the graph does
@@ -322,6 +330,38 @@ class Isam2Tracker:
         else:
             self._read_new(st, i, v)
         self.st = st
+        if problem.rounds.t_s[i] >= self._mirror_next_s:
+            self._check_mirrors(i + 1)
+
+    def _check_mirrors(self, n: int) -> list[int]:
+        """Move speakers to the mirror side of the path where rounds [0, n) say so; re-solve then.
+
+        The bootstrap window's path is often too flat to tell a speaker from its
+        mirror image (:mod:`fgslam.backend.mirror`); once the path has left its
+        plane the arrivals decide, and a speaker on the wrong side cannot cross
+        it by iSAM2's small steps. Where the mirror side is a candidate, every
+        factor so far is solved in batch from both sides, and iSAM2 restarts at
+        the better optimum (``info["mirror_moves"]`` counts the moves). The next check
+        comes when the recording has doubled (a path that grows adds sides to
+        tell apart): a few checks, each reading the whole estimate. Returns the
+        speakers whose side the arrivals do not decide.
+        """
+        problem = self.problem
+        t0 = float(problem.rounds.t_s[0])
+        self._mirror_next_s = t0 + 2.0 * (float(problem.rounds.t_s[n - 1]) - t0)
+        cur = self.current(self.st, n)
+        st = self._merge(self.st, cur, n)  # smoothed as far as the solver holds the rounds
+        for j in np.nonzero(problem.active & ~problem.known)[0]:  # the current speaker segment's
+            st.speakers_m[j] = self.speaker(int(j))
+            if problem.latency_free[j]:
+                st.latency_m[j] = self.isam.calculateEstimateDouble(self._rekey.get(D(int(j)), D(int(j))))
+        new, moved, ambiguous = resolve_mirrors(problem, st, n, cur, lambda v: self._solve_all(v, n),
+                                                self.graph_all.error, optimal=False)
+        self.mirror_moves += len(moved)
+        if new is not cur:  # solved in batch (both sides compared at their optima): a new solver there
+            self._restart(new, n)
+            self.read_round(self.st, n - 1)  # the new solver's estimate of the latest round, as after a re-bootstrap
+        return ambiguous
 
     def _grown(self, n: int) -> State:
         """:func:`grow` of the latest estimate to ``n`` rounds, a new state, without copying every round.
@@ -383,6 +423,7 @@ class Isam2Tracker:
         iterations left the estimate up to 1-3 cm short of its optimum.
         """
         n = self.n_rounds
+        warn_ambiguous(self.problem, self._check_mirrors(n), self.mirror_info)
         # fixed lag: speakers that moved on after rounds left the window are solved again in batch, so that
         # the noise refit starts from the optimum, and again after it, so that the smoother ends linearised
         # near the optimum; iSAM2's own iterations before the refit too: the batch fits the model at its
@@ -393,7 +434,7 @@ class Isam2Tracker:
         self._relinearize_stale(n)
         result = self._converge()
         if self.lag_s > 0:
-            return self.current(self.st, n)
+            return self.current(self.st, n, result)
         for _ in range(self.acfg.final_relinearizations):
             # relinearise every factor at the estimate in a fresh iSAM2 and take one Gauss-Newton step
             self.isam = gtsam.ISAM2(self.params)
@@ -411,36 +452,25 @@ class Isam2Tracker:
         lower it (stopping at the first one left 2d-6spk-lat 2.5 cm from batch,
         with three 0.87 cm); the solver itself stays at the last iterate (up to
         ``FINAL_PATIENCE`` steps past the best), where :meth:`refit_noise` and the
-        sigmas read it. Fixed lag: up to ``final_iterations`` cycles of
-        ``relinearize_skip`` updates (the smoother checks for relinearisation once
-        a cycle); its window's estimate is returned. A failed iteration keeps the
-        last estimate.
+        sigmas read it. Fixed lag: the same on the smoother's iSAM2, the error
+        that of its factors; its window's estimate is returned. A failed
+        iteration keeps the last estimate.
         """
-        if self.lag_s > 0:
-            prev = self.isam.calculateEstimate()
-            for _ in range(self.acfg.final_iterations):
-                try:
-                    for _ in range(self.acfg.relinearize_skip):
-                        self.isam.update()
-                except RuntimeError as exc:  # keep the last estimate: it is the smoother's own
-                    log.warning("iSAM2 final iteration failed (%s); keeping the last estimate", _one_line(exc, 100))
-                    break
-                cur = self.isam.calculateEstimate()
-                self.final_iterations_run += 1
-                if largest_change(prev, cur) < CONVERGED_M:
-                    return cur
-                prev = cur
-            return prev
-        result = prev = self.isam.calculateBestEstimate()  # full back-substitution, no wildfire threshold
-        err, worse = self.graph_all.error(result), 0
+        # fixed lag: the same iterations on the smoother's own iSAM2 (no keys come or go) and its factors
+        # (the marginal prior of the rounds that left); its thresholds alone stopped 3.6 cm short along the
+        # weak direction without odometry (2d-4spk-noodo-lat)
+        isam = self.isam if self.lag_s <= 0 else self.isam.getISAM2()
+        error = self.graph_all.error if self.lag_s <= 0 else isam.getFactorsUnsafe().error
+        result = prev = isam.calculateBestEstimate()  # full back-substitution, no wildfire threshold
+        err, worse = error(result), 0
         for _ in range(self.acfg.final_iterations):
             try:
-                self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
+                isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True)
             except RuntimeError as exc:
                 log.warning("iSAM2 final iteration failed (%s); keeping the last estimate", _one_line(exc, 100))
                 break
-            cand = self.isam.calculateBestEstimate()
-            e = self.graph_all.error(cand)
+            cand = isam.calculateBestEstimate()
+            e = error(cand)
             self.final_iterations_run += 1
             step = largest_change(prev, cand)
             prev = cand
@@ -552,11 +582,19 @@ class Isam2Tracker:
 
     def _resolve_all(self, cur: gtsam.Values, n: int) -> None:
         """A batch solve of every factor so far from ``cur``, and a new solver at its optimum."""
+        self._restart(self._solve_all(cur, n), n)
+
+    def _solve_all(self, cur: gtsam.Values, n: int) -> gtsam.Values:
+        """The optimum of every factor so far (rounds [0, n)), by LM from ``cur``."""
         problem = self.problem
         st = problem.state(cur, n, self.st)
-        cur, _ = levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
-                                     lambda: problem.weak_priors(st, n, 10.0), "iSAM2 re-bootstrap",
-                                     converged_m=CONVERGED_M)
+        return levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
+                                   lambda: problem.weak_priors(st, n, 10.0), "iSAM2 re-bootstrap",
+                                   converged_m=CONVERGED_M)[0]
+
+    def _restart(self, cur: gtsam.Values, n: int) -> None:
+        """A new solver of every factor so far at ``cur`` (an optimum of them)."""
+        problem = self.problem
         self.st = self._merge(self.st, cur, n)
         frozen, self.frozen = self.frozen, 0
         self._start(self.graph_all, cur, lambda: problem.weak_priors(self.st, n, 10.0))
@@ -739,10 +777,11 @@ class Isam2Tracker:
         pose = (v.atPose2 if self.problem.d == 2 else v.atPose3)(X(i)).retract(dx)
         self._store(st, i, pose, v.atDouble(B(i)) + db)
 
-    def current(self, st: State, n: int) -> gtsam.Values:
-        """The estimate of rounds [0, n) and the globals: the solver's, plus the frozen rounds from ``st``."""
+    def current(self, st: State, n: int, window: gtsam.Values | None = None) -> gtsam.Values:
+        """The estimate of rounds [0, n) and the globals: the solver's (or ``window``), plus the frozen rounds
+        from ``st``."""
         problem = self.problem
-        cur = self.isam.calculateEstimate()
+        cur = self.isam.calculateEstimate() if window is None else gtsam.Values(window)
         gone = self.frozen
         while gone > 0 and cur.exists(X(gone - 1)):  # read ahead of its marginalisation, still in the window
             gone -= 1
@@ -792,6 +831,7 @@ class Isam2Tracker:
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
                 "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
                 "final_iterations": self.final_iterations_run,
+                "mirror_moves": self.mirror_moves, **self.mirror_info,
                 **update_stats(self.update_ms),
                 "update_cpu_ms": update_stats(self.update_cpu_ms)["update_ms"],
                 "predict_ms_median": float(np.median(self.predict_ms)) if self.predict_ms else 0.0}

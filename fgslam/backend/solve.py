@@ -22,6 +22,7 @@ from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import (CONVERGED_M, Isam2Config, Isam2Tracker, bootstrap_window, refit_model,
                                   refit_passes)
 from fgslam.backend.measurements import build_rounds
+from fgslam.backend.mirror import resolve_mirrors, warn_ambiguous
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import SolverError
 from fgslam.estimate import Estimate
@@ -86,7 +87,11 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     """The batch solve of every round from ``values``: LM, then the noise refit and solve again.
 
     ``frame`` is the state whose first pose fixes the gauge (:meth:`Problem.frame_factors`).
-    After the first solve (:func:`~fgslam.backend.isam2.refit_model`), without
+    After the first solve, a speaker that a flat path left on its mirror side is
+    moved across (:func:`~fgslam.backend.mirror.resolve_mirrors`: LM from the
+    mirror side); speakers whose side the arrivals do not decide are named in
+    ``info["mirror_ambiguous"]`` (and a warning). Then
+    (:func:`~fgslam.backend.isam2.refit_model`), without
     odometry the motion within each round is first taken from the solved track
     (constant velocity) and LM runs again; then each speaker's range sigma is
     refitted from the residuals and the late-side kernel's weights are fitted
@@ -105,6 +110,14 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
                                        lambda: problem.weak_priors(frame, K, 10.0), "batch solve", ordering,
                                        CONVERGED_M)
     final = problem.state(result, K, frame)
+    # a speaker on the wrong side of a flat path: the graph solved again from its mirror side
+    result, moved, ambiguous = resolve_mirrors(problem, final, K, result, lambda v: levenberg_marquardt(
+        graph, v, gcfg.max_iterations, gcfg.relative_tol, lambda: problem.weak_priors(final, K, 10.0),
+        "batch solve (mirror side)", ordering, CONVERGED_M)[0], graph.error)
+    warn_ambiguous(problem, ambiguous, info)
+    if moved:
+        info["error_final"] = graph.error(result)
+        final = problem.state(result, K, frame)
     for p in range(refit_passes(problem)):
         # without odometry first the motion within each round from the solved track (constant velocity); then
         # per-speaker noise from the residuals (first fit), the late-side kernel's weights; then solve again

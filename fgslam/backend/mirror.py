@@ -1,0 +1,182 @@
+"""Mirror check: a speaker on the wrong side of the microphone's path.
+
+Ranges from a path that stays near a plane (3D) or a line (2D) fit a speaker
+and its mirror image across that plane equally well; only the path's small
+excursions out of it tell the two apart. The initial window is often too flat
+to decide (the 3D hall's first 15 s: 4 cm height spread), so the ring search
+may start a speaker on the wrong side, and the least-squares solve cannot
+cross the plane: in the 3D hall a speaker 2.6 m above the floor ended 0.7 m
+below it, 3.4 m from the truth. Once the solved path spans more of the room,
+each unknown speaker's mirror side is tried where the path is flat (its
+smallest spread below ``FLAT_RATIO`` of its largest; a 2D loop never is):
+
+1. with the path fixed, the speaker's arrivals are refitted from its mirror
+   image (cheap); a fit that comes back to the same point ends the check for
+   that speaker. The refit cannot decide: the solved path has adapted to the
+   speaker where it is (on an exactly flat path, where both sides are equal,
+   it favoured the current side by 200 range variances, and iSAM2's path at
+   the finish the wrong one by 130; with another speaker 2.6 m off it
+   favoured a wrong S2 by 2300); it only orders the candidates;
+2. the whole graph is solved again from the mirror side, and the speaker moves
+   when that optimum is decisively lower; within that margin either way, and
+   more than ``AMBIGUOUS_M`` apart, the speaker is *ambiguous* (its side of the
+   path is a guess, reported).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L
+
+from fgslam.backend.graph import Problem, State
+from fgslam.backend.init import _sensor_positions, refine_ring
+
+log = logging.getLogger(__name__)
+
+#: a speaker moves to its mirror side when the graph's optimum there is lower by this many range variances
+#: (chi-square; a decisive likelihood ratio; on an exactly flat path both sides are equal)
+MIN_GAIN_SIGMA2 = 25.0
+#: the check runs where the path's smallest spread (standard deviation across its best-fitting plane or line)
+#: is below this share of its largest: the 3D hall 0.06, synthetic 3D loops 0.05-0.12, 2D loops 0.37-0.74 (the
+#: elongated path of 2d-5spk-noodo 0.22)
+FLAT_RATIO = 0.25
+#: two equally good sides closer than this are not reported as ambiguous (a speaker near the path's plane)
+AMBIGUOUS_M = 0.1
+#: arrivals per speaker the path-fixed refit uses at most (evenly spread over the rounds): it decides between
+#: two points metres apart, and at an hour of rounds the refits would cost 0.1 s
+MAX_ARRIVALS = 3000
+#: residuals are truncated at this many of the speaker's range sigmas (echoes get no say)
+TRUNCATE_SIGMA = 3.0
+
+
+def reflect(s_m: np.ndarray, p_m: np.ndarray) -> np.ndarray:
+    """``s_m`` (d,) mirrored across the best-fitting hyperplane (3D: plane, 2D: line) of the points ``p_m`` (n, d)."""
+    centre = p_m.mean(0)
+    normal = np.linalg.svd(p_m - centre, full_matrices=False)[2][-1]
+    return s_m - 2.0 * ((s_m - centre) @ normal) * normal
+
+
+def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[int, np.ndarray, float]]:
+    """Step 1: unknown speakers whose mirror side is worth a solve, path of rounds [0, n) fixed, best first.
+
+    None unless the path is flat (``FLAT_RATIO``). Each active speaker without
+    a known position is refitted (robust, path and per-round offsets of ``st``
+    fixed, its latency free where it is estimated) from where it is and from
+    its mirror image across the path's best-fitting plane. Returns (speaker,
+    mirror fit position (d,) m, its latency m) where the mirror fit is another
+    point, ordered by how much lower its residuals are.
+    """
+    r = problem.rounds
+    m_all = problem.m_idx[r.round_idx[problem.m_idx] < n]
+    path = _sensor_positions(problem, st, m_all[::-(-len(m_all) // MAX_ARRIVALS)])
+    spread = np.linalg.svd(path - path.mean(0), compute_uv=False)
+    log.debug("mirror check on %d rounds: the path's spread across its plane is %.3f of its largest", n,
+              spread[-1] / spread[0])
+    if spread[-1] > FLAT_RATIO * spread[0]:
+        return []
+    out = []
+    for j in np.nonzero(problem.active & ~problem.known)[0]:
+        m = m_all[r.speaker[m_all] == j]
+        if len(m) < problem.cfg.min_speaker_arrivals:
+            continue
+        m = m[::-(-len(m) // MAX_ARRIVALS)]
+        p = _sensor_positions(problem, st, m)
+        z = r.range_m[m] - st.bias_m[r.round_idx[m]]
+        if problem.latency_free[j]:
+            basis = np.ones((len(m), 1))  # the latency, fitted with the position
+        else:
+            z = z - st.latency_m[j]
+            basis = np.zeros((len(m), 0))
+        sigma = problem.speaker_sigma_m[j]
+        h = TRUNCATE_SIGMA * sigma
+        box = np.full(problem.d, np.inf)
+        here = refine_ring(p, z, basis, st.speakers_m[j], h, -box, box)
+        there = refine_ring(p, z, basis, reflect(st.speakers_m[j], p), h, -box, box)
+        gain = (here[2] - there[2]) / sigma ** 2
+        log.debug("mirror check of '%s' on %d rounds: %s (mirror fit %s), path-fixed gain %.1f",
+                  problem.ds.speakers[j].id, n, np.round(here[0], 3), np.round(there[0], 3), gain)
+        if np.linalg.norm(there[0] - here[0]) > h:
+            lat = float(there[1][0]) if problem.latency_free[j] else float(st.latency_m[j])
+            out.append((gain, int(j), there[0], lat))
+    return [(j, pos, lat) for _, j, pos, lat in sorted(out, key=lambda c: -c[0])]
+
+
+def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
+                    solve: Callable[[gtsam.Values], gtsam.Values], error: Callable[[gtsam.Values], float],
+                    optimal: bool = True) -> tuple[gtsam.Values, list[int], list[int]]:
+    """Move speakers to the mirror side of the path where the arrivals say so (module docstring).
+
+    Parameters
+    ----------
+    problem : Problem
+    st : State
+        The solved estimate of rounds [0, n), as ``values``.
+    n : int
+    values : gtsam.Values
+        The solution the check starts from (every speaker segment's variable is moved with its speaker).
+    solve : callable
+        Values -> the optimum of the graph from there (the solver's own LM).
+    error : callable
+        Values -> the graph's error (half its chi-square).
+    optimal : bool
+        ``values`` is the graph's optimum; otherwise it is solved first where
+        there is a candidate, so that both sides are compared at their optima.
+
+    Returns
+    -------
+    values : gtsam.Values
+        ``values`` (the same object when no candidate was solved), or the
+        optimum it was compared at, or that with the moved speakers on their
+        mirror side.
+    moved, ambiguous : list of int
+        The speakers moved; those whose side the arrivals do not decide.
+    """
+    moved, ambiguous = [], []
+    candidates = mirror_candidates(problem, st, n)
+    if not candidates:
+        return values, moved, ambiguous
+    best = values if optimal else solve(values)
+    best_err = error(best)
+    for j, pos, lat in candidates:
+        sid = problem.ds.speakers[j].id
+        cand = solve(_with_speaker(best, problem, j, pos, lat))
+        at = np.asarray(cand.atPoint2(L(j)) if problem.d == 2 else cand.atPoint3(L(j)))
+        if np.linalg.norm(at - pos) > np.linalg.norm(at - st.speakers_m[j]):
+            continue  # the solve went back across: one solution
+        gain = 2.0 * (best_err - error(cand))
+        log.debug("mirror side of '%s': graph optimum lower by %.1f range variances", sid, gain)
+        if gain > MIN_GAIN_SIGMA2:
+            log.info("speaker '%s': moved to the mirror side of the path, %s -> %s m (chi-square lower by %.0f)",
+                     sid, np.round(st.speakers_m[j], 3), np.round(at, 3), gain)
+            best, best_err = cand, error(cand)
+            moved.append(j)
+        elif gain > -MIN_GAIN_SIGMA2 and np.linalg.norm(at - st.speakers_m[j]) > AMBIGUOUS_M:
+            ambiguous.append(j)
+    return best, moved, ambiguous
+
+
+def _with_speaker(values: gtsam.Values, problem: Problem, j: int, pos: np.ndarray, lat: float) -> gtsam.Values:
+    """A copy of ``values`` with every variable of speaker ``j`` (each segment's L, D) at ``pos``, ``lat``."""
+    out = gtsam.Values(values)
+    for key in out.keys():
+        sym = gtsam.Symbol(key)
+        if sym.index() % problem.J != j:
+            continue
+        if chr(sym.chr()) == "l":
+            out.update(key, np.asarray(pos, dtype=float))
+        elif chr(sym.chr()) == "d":
+            out.update(key, float(lat))
+    return out
+
+
+def warn_ambiguous(problem: Problem, ambiguous: list[int], info: dict) -> None:
+    """Log the speakers ``resolve_mirrors`` found ambiguous, once, and list their ids in ``info``."""
+    ids = [problem.ds.speakers[j].id for j in ambiguous]
+    info["mirror_ambiguous"] = ids
+    for sid in ids:
+        log.warning("speaker '%s': its mirror image through the plane of the path fits the arrivals as well; "
+                    "its side of that plane is a guess (only a path that leaves the plane can tell)", sid)

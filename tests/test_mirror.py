@@ -1,0 +1,114 @@
+"""Mirror check: a speaker started on the wrong side of the microphone's path is moved across.
+
+Synthetic 3D arrivals (6 speakers, 2 known, 10 us timing noise, odometry; seed 3, whose unknown speaker
+S3 the least-squares solve cannot bring back from its mirror image by itself). Tolerances (physical units):
+- a solved speaker reflected through the plane of the first 20 s of path (where LM alone stays) is moved
+  back to within ``BACK_TOL_M`` = 2 cm of where it was; a speaker on the right side is not moved;
+- a path at one height (z = 0.8 m): batch and iSAM2 name every unknown speaker ambiguous, and each is within
+  ``FLAT_TOL_M`` = 10 cm of the truth or of its mirror image (from a flat path heights are weakly determined);
+- iSAM2 bootstrapped with S3 mirrored (its batch bootstrap stays there, 15 s of path) has S3 within
+  ``SPEAKER_TOL_M`` = 5 cm of the truth after the first check, 10 s later (without the check: metres off).
+  The full batch solve brings this one back by itself; the 3D hall of ``experiments/bench/backend.py`` is
+  the end-to-end case where it does not (3.4 m -> 0.23 m).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fgslam.backend import isam2 as isam2_mod
+from fgslam.backend import solve
+from fgslam.backend.graph import GraphConfig
+from fgslam.backend.init import InitConfig, _sensor_positions
+from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window
+from fgslam.backend.mirror import reflect, resolve_mirrors
+from fgslam.backend.optimize import levenberg_marquardt
+from fgslam.backend.synthetic import SyntheticConfig, make_dataset
+
+BACK_TOL_M = 0.02
+SPEAKER_TOL_M = 0.05
+FLAT_TOL_M = 0.10
+MIRRORED = 3  # S3, unknown
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    ds, _ = make_dataset(SyntheticConfig(seed=3, dimension=3, n_speakers=6, known_speakers=2, duration_s=40.0))
+    return ds
+
+
+def _mirrored(problem, st, n):
+    """``st`` with speaker ``MIRRORED`` reflected through the plane of the path of rounds [0, n)."""
+    m = problem.m_idx[problem.rounds.round_idx[problem.m_idx] < n]
+    out = st.copy()
+    out.speakers_m[MIRRORED] = reflect(st.speakers_m[MIRRORED], _sensor_positions(problem, st, m))
+    return out
+
+
+def test_reflect_mirrors_through_the_best_fitting_plane():
+    rng = np.random.default_rng(0)
+    p = np.column_stack([rng.uniform(0, 5, 200), rng.uniform(0, 4, 200), 1.5 + rng.normal(0, 1e-3, 200)])
+    s = np.array([1.0, 2.0, 2.7])
+    assert np.allclose(reflect(s, p), [1.0, 2.0, 0.3], atol=0.01)
+    assert np.allclose(reflect(reflect(s, p), p), s)
+
+
+def test_mirrored_speaker_is_moved_back_and_a_right_one_is_not(dataset):
+    problem = solve.make_problem(dataset, GraphConfig())
+    K = len(problem.rounds)
+    st, n = solve.initialize_window(problem, InitConfig())
+    st = solve.propagate(problem, st, n, InitConfig())
+    values = problem.values(st, 0, K, True)
+    graph, result, solved, _ = solve.batch_refine(problem, st, values, GraphConfig(),
+                                                  solve.round_ordering(problem, values))
+    assert np.linalg.norm(solved.speakers_m[MIRRORED] - dataset.truth.speakers["S3"]) < SPEAKER_TOL_M
+
+    def lm(v, g=graph):
+        return levenberg_marquardt(g, v, 100, 1e-5, converged_m=1e-3)[0]
+
+    same, moved, ambiguous = resolve_mirrors(problem, solved.copy(), K, result, lm, graph.error)
+    assert same is result and moved == [] and ambiguous == []
+    # the first 20 s: their path is flat enough that LM from the mirror side stays there
+    n = 200
+    window = problem.round_factors(0, n)
+    window.push_back(problem.frame_factors("map", solved))
+    wrong = _mirrored(problem, solved, n)
+    start = lm(problem.values(wrong, 0, n, True), window)
+    at = problem.state(start, n, wrong)
+    assert np.linalg.norm(at.speakers_m[MIRRORED] - solved.speakers_m[MIRRORED]) > 1.0
+    back, moved, ambiguous = resolve_mirrors(problem, at, n, start, lambda v: lm(v, window), window.error)
+    assert moved == [MIRRORED] and ambiguous == []
+    assert np.linalg.norm(problem.state(back, n, at).speakers_m[MIRRORED] - solved.speakers_m[MIRRORED]) < BACK_TOL_M
+
+
+def test_a_flat_path_leaves_the_side_undecided_and_says_so(caplog):
+    """Microphone at one height (a ground robot): every unknown speaker's mirror image fits as well."""
+    spk = [[0.3, 1.0, 2.5], [7.7, 2.0, 0.5], [4.0, 5.7, 2.2], [0.3, 4.5, 0.1], [7.7, 5.0, 2.6]]
+    ds, _ = make_dataset(SyntheticConfig(seed=1, dimension=3, room_m=(8.0, 6.0, 1.2), speaker_positions=spk,
+                                         known_speakers=2, duration_s=40.0))
+    assert np.ptp(ds.truth.trajectory.position_m[:, 2]) < 1e-9
+    for est in (solve.solve_batch(ds, {}), solve.solve_isam2(ds, {"isam2": Isam2Config(progress=False)})):
+        assert sorted(est.info["mirror_ambiguous"]) == ["S2", "S3", "S4"]
+        for sid in ("S2", "S3", "S4"):  # the truth or its mirror image through the path's plane, z = 0.8 m
+            truth = ds.truth.speakers[sid]
+            image = truth * [1, 1, -1] + [0, 0, 1.6]
+            assert min(np.linalg.norm(est.speakers[sid] - truth), np.linalg.norm(est.speakers[sid] - image)) \
+                < FLAT_TOL_M
+    assert "its side of that plane is a guess" in caplog.text
+
+
+def test_isam2_started_mirrored_moves_the_speaker_while_tracking(dataset):
+    gcfg, icfg, acfg = GraphConfig(), InitConfig(), Isam2Config(progress=False)
+    problem = solve.make_problem(dataset, gcfg)
+    st, n = bootstrap_window(problem, icfg, acfg)
+    tracker = Isam2Tracker(problem, gcfg, icfg, acfg)
+    tracker.bootstrap(_mirrored(problem, st, n), n)
+    assert np.linalg.norm(tracker.speaker(MIRRORED) - dataset.truth.speakers["S3"]) > 1.0  # LM stayed there
+    t_check = problem.rounds.t_s[n - 1] + isam2_mod.MIRROR_CHECK_S
+    for i in range(n, len(problem.rounds)):
+        tracker.add_round(i)
+        if problem.rounds.t_s[i] >= t_check:
+            break
+    assert tracker.mirror_moves == 1  # at the first check, before the end of the recording
+    assert np.linalg.norm(tracker.speaker(MIRRORED) - dataset.truth.speakers["S3"]) < SPEAKER_TOL_M
