@@ -6,8 +6,11 @@ S3 the least-squares solve cannot bring back from its mirror image by itself). T
   back to within ``BACK_TOL_M`` = 2 cm of where it was; a speaker on the right side is not moved;
 - a path at one height (z = 0.8 m): batch and iSAM2 name every unknown speaker ambiguous, and each is within
   ``FLAT_TOL_M`` = 10 cm of the truth or of its mirror image (from a flat path heights are weakly determined);
-- iSAM2 bootstrapped with S3 mirrored (its batch bootstrap stays there, 15 s of path) has S3 within
-  ``SPEAKER_TOL_M`` = 5 cm of the truth after the first check, 10 s later (without the check: metres off).
+- iSAM2 (30 s and 5 s lag) bootstrapped with S3 mirrored (its batch bootstrap stays there, 15 s of path)
+  has every unknown speaker within ``SPEAKER_TOL_M`` = 5 cm of the truth after the first check, 10 s later
+  (without the check: metres off), and none reported ambiguous at the finish;
+- latencies estimated: a candidate start shifts the per-round combined offsets with the latency (graph
+  error within 100x of the optimum's, not the 1e8 of exact links broken).
   The full batch solve brings this one back by itself; the 3D hall of ``experiments/bench/backend.py`` is
   the end-to-end case where it does not (3.4 m -> 0.23 m).
 """
@@ -16,13 +19,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from gtsam.symbol_shorthand import D, L
 
 from fgslam.backend import isam2 as isam2_mod
 from fgslam.backend import solve
 from fgslam.backend.graph import GraphConfig
-from fgslam.backend.init import InitConfig, _sensor_positions
+from fgslam.backend.init import InitConfig, sensor_positions
 from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window
-from fgslam.backend.mirror import reflect, resolve_mirrors
+from fgslam.backend.mirror import _with_speaker, reflect, resolve_mirrors
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset
 
@@ -42,7 +46,7 @@ def _mirrored(problem, st, n):
     """``st`` with speaker ``MIRRORED`` reflected through the plane of the path of rounds [0, n)."""
     m = problem.m_idx[problem.rounds.round_idx[problem.m_idx] < n]
     out = st.copy()
-    out.speakers_m[MIRRORED] = reflect(st.speakers_m[MIRRORED], _sensor_positions(problem, st, m))
+    out.speakers_m[MIRRORED] = reflect(st.speakers_m[MIRRORED], sensor_positions(problem, st, m))
     return out
 
 
@@ -98,8 +102,9 @@ def test_a_flat_path_leaves_the_side_undecided_and_says_so(caplog):
     assert "its side of that plane is a guess" in caplog.text
 
 
-def test_isam2_started_mirrored_moves_the_speaker_while_tracking(dataset):
-    gcfg, icfg, acfg = GraphConfig(), InitConfig(), Isam2Config(progress=False)
+@pytest.mark.parametrize("lag_s", [30.0, 5.0])
+def test_isam2_started_mirrored_moves_the_speaker_while_tracking(dataset, lag_s):
+    gcfg, icfg, acfg = GraphConfig(), InitConfig(), Isam2Config(progress=False, lag_s=lag_s)
     problem = solve.make_problem(dataset, gcfg)
     st, n = bootstrap_window(problem, icfg, acfg)
     tracker = Isam2Tracker(problem, gcfg, icfg, acfg)
@@ -110,5 +115,27 @@ def test_isam2_started_mirrored_moves_the_speaker_while_tracking(dataset):
         tracker.add_round(i)
         if problem.rounds.t_s[i] >= t_check:
             break
-    assert tracker.mirror_moves == 1  # at the first check, before the end of the recording
-    assert np.linalg.norm(tracker.speaker(MIRRORED) - dataset.truth.speakers["S3"]) < SPEAKER_TOL_M
+    # at the first check, before the end of the recording; this seed's S5 starts mirrored too
+    assert tracker.mirror_moves >= 1 and tracker.mirror_resolves == 1
+    for j in (2, 3, 4, 5):
+        assert np.linalg.norm(tracker.speaker(j) - dataset.truth.speakers[f"S{j}"]) < SPEAKER_TOL_M
+    for i in range(i + 1, len(problem.rounds)):
+        tracker.add_round(i)
+    tracker.finish()
+    assert tracker.info()["mirror_ambiguous"] == []  # decided, not a guess
+
+
+def test_mirror_candidate_keeps_the_latency_links(dataset):
+    """With latencies estimated, the candidate start moves the per-round combined offsets with the latency."""
+    problem = solve.make_problem(dataset, GraphConfig(estimate_latency=True))
+    K = len(problem.rounds)
+    st, n = solve.initialize_window(problem, InitConfig())
+    st = solve.propagate(problem, st, n, InitConfig())
+    graph = problem.round_factors(0, K)
+    graph.push_back(problem.frame_factors("map", st))
+    values = levenberg_marquardt(graph, problem.values(st, 0, K, True), 100, 1e-5, converged_m=1e-3)[0]
+    lat_m = values.atDouble(D(MIRRORED)) + 0.05
+    start = _with_speaker(values, problem, MIRRORED, np.asarray(values.atPoint3(L(MIRRORED))), lat_m)
+    assert start.atDouble(D(MIRRORED)) == pytest.approx(lat_m)
+    # 5 cm more latency on one speaker costs about its residuals' worth, not the exact links' (1e8 before)
+    assert graph.error(start) < 100 * graph.error(values)

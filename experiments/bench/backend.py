@@ -148,7 +148,8 @@ def run_case(case: Case, duration_s: float, truth_arrivals: bool = False, lag_s:
             "i_spk_max": mi["speaker_error"]["max_m"], "i_rmse": mi["trajectory"]["rmse_m"],
             "batch_s": t_batch, "upd": isam.info["update_ms"], "diff": diff,
             # batch solves inside iSAM2: re-solves at finish (fixed lag) and re-bootstraps after a failed update
-            "resolves": isam.info["final_resolves"], "rebootstraps": isam.info["rebootstraps"]}
+            "resolves": isam.info["final_resolves"], "rebootstraps": isam.info["rebootstraps"],
+            "mirror": isam.info["mirror_resolves"]}
 
 
 #: iSAM2 modes of the scaling run: label -> [isam2] settings
@@ -204,9 +205,10 @@ def main() -> None:
         mode = "full iSAM2" if args.isam2_lag_s <= 0 else f"iSAM2 lag {args.isam2_lag_s:g} s"
         print(f"backend benchmark, {source} ({args.duration_s:g} s recordings, {mode}); {TARGETS}\n"
               "re-solves = batch re-solves inside iSAM2 at finish (fixed lag, stale linearisation or a noise refit "
-              "after rounds were marginalised) + re-bootstraps after a failed update\n")
+              "after rounds were marginalised) + re-bootstraps after a failed update + mirror-check solves "
+              "(a flat path, docs/backend.md)\n")
     head = (f"{'case':<32}{'spk med':>9}{'spk max':>9}{'RMSE':>8}{'RMSE al':>9}{'iS spk':>8}{'iS RMSE':>9}"
-            f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}{'re-solves':>10}{'arr>10cm':>9}")
+            f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}{'re-solves':>14}{'arr>10cm':>9}")
     if cases:
         print(head + "\n" + "-" * len(head))
     for case in cases:
@@ -215,7 +217,8 @@ def main() -> None:
         print(f"{r['case']:<32}{r['spk_med'] * 100:>7.2f}cm{r['spk_max'] * 100:>7.2f}cm{r['rmse'] * 100:>6.2f}cm"
               f"{r['rmse_al'] * 100:>7.2f}cm{r['i_spk_max'] * 100:>6.2f}cm{r['i_rmse'] * 100:>7.2f}cm"
               f"{r['diff'] * 100:>6.2f}cm{r['batch_s']:>7.2f}s{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}"
-              f"{r['resolves']:>6d} + {r['rebootstraps']:<1d}{r['fe_off'] * 100:>8.0f}%", flush=True)
+              f"{r['resolves']:>6d} + {r['rebootstraps']:<1d} + {r['mirror']:<1d}{r['fe_off'] * 100:>8.0f}%",
+              flush=True)
     if args.no_scaling:
         return
     if cases:

@@ -264,7 +264,7 @@ def _window(problem: Problem, icfg: InitConfig) -> int:
     return min(n, len(r))
 
 
-def _sensor_positions(problem: Problem, st: State, m: np.ndarray) -> np.ndarray:
+def sensor_positions(problem: Problem, st: State, m: np.ndarray) -> np.ndarray:
     """Microphone position at arrivals ``m`` in the frame of ``st`` (pose plus rotated body offset)."""
     r = problem.rounds
     i = r.round_idx[m]
@@ -290,7 +290,7 @@ def _find_speakers(problem: Problem, st: State, n: int, icfg: InitConfig, offset
     m_all = np.nonzero(problem.mark & (r.round_idx < n))[0]
     if located is not None:
         m_all = m_all[located[r.round_idx[m_all]]]
-    p_all = _sensor_positions(problem, st, m_all)
+    p_all = sensor_positions(problem, st, m_all)
     step = icfg.grid_step_m * (2.0 if d == 3 else 1.0)
     lo, hi = _search_box(st.position_m[:n], icfg.search_margin_m, d)
     huber = 3 * problem.cfg.range_sigma_m + step

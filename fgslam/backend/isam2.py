@@ -90,8 +90,8 @@ class Isam2Config:
     #: previous ones by an exact equality, so an update touches only the current segment's factors on
     #: them (0: one variable each for the whole recording)
     segment_rounds: int = 200
-    #: at most this many final iterations (fixed lag: cycles of ``relinearize_skip`` updates) after the last
-    #: round; they stop once the estimate moves by less than 1 mm (:meth:`Isam2Tracker.finish`)
+    #: at most this many final iterations (forced relinearisations; fixed lag: of the smoother's iSAM2) after
+    #: the last round; they stop once the estimate moves by less than 1 mm (:meth:`Isam2Tracker.finish`)
     final_iterations: int = 20
     final_relinearizations: int = 0
     progress: bool = True
@@ -217,9 +217,11 @@ class Isam2Tracker:
         #: model refits at finish that changed the model (:meth:`refit_noise`; without odometry the first,
         #: the within-round motion from the track, always counts)
         self.refit_passes = 0
-        self.final_iterations_run = 0  # iterations (fixed lag: cycles) run by :meth:`finish`
+        self.final_iterations_run = 0  # forced relinearisations run by :meth:`finish`
         self.mirror_moves = 0  # speakers moved to the mirror side of the path (:meth:`_check_mirrors`)
+        self.mirror_resolves = 0  # batch solves of every round so far by the mirror check, and restarts
         self._mirror_next_s = np.inf  # round time of the next mirror check, s
+        self._mirror_n, self._mirror_ambiguous = 0, []  # rounds of the last check, its ambiguous speakers
         self.mirror_info: dict = {}  # the finish's check: ``mirror_ambiguous``
         self.frozen = 0  # rounds [0, frozen) read for the last time (marginalised, or about to be)
         #: speaker segments (full iSAM2 only): segment c > 0 holds L(c*J + j) and D(c*J + j) for L(j), D(j)
@@ -305,14 +307,9 @@ class Isam2Tracker:
             for key in v.keys():
                 if not cur.exists(key):  # a failed update may already hold some of the new variables
                     cur.insert(key, _value(v, key, problem.d))
-            cur, _ = levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
-                                         lambda: problem.weak_priors(problem.state(cur, i + 1, st), i + 1, 10.0),
-                                         "iSAM2 re-bootstrap")
-            st = self._merge(st, cur, i + 1)
-            self.frozen = 0
-            self._start(self.graph_all, cur, lambda: problem.weak_priors(st, i + 1, 10.0))
+            self._restart(self._solve_all(cur, i + 1, "iSAM2 re-bootstrap"), i + 1)
+            st = self.st
             idx = list(range(base, base + n_new))  # a fresh solver numbers the factors as graph_all does
-            self._arrival_idx = {r: (list(a), list(a)) for r, (_, a) in self._arrival_idx.items()}
         else:
             self._push(g, n_new, refresh)
             if refresh:  # round i-1's arrival factors were replaced: their new indices in the solver
@@ -341,7 +338,8 @@ class Isam2Tracker:
         plane the arrivals decide, and a speaker on the wrong side cannot cross
         it by iSAM2's small steps. Where the mirror side is a candidate, every
         factor so far is solved in batch from both sides, and iSAM2 restarts at
-        the better optimum (``info["mirror_moves"]`` counts the moves). The next check
+        the better optimum (``info["mirror_moves"]`` counts the moves,
+        ``info["mirror_resolves"]`` the batch solves and restarts). The next check
         comes when the recording has doubled (a path that grows adds sides to
         tell apart): a few checks, each reading the whole estimate. Returns the
         speakers whose side the arrivals do not decide.
@@ -349,18 +347,24 @@ class Isam2Tracker:
         problem = self.problem
         t0 = float(problem.rounds.t_s[0])
         self._mirror_next_s = t0 + 2.0 * (float(problem.rounds.t_s[n - 1]) - t0)
+        if n == self._mirror_n:
+            return self._mirror_ambiguous  # the last update checked these rounds already
+        self._mirror_n = n
         cur = self.current(self.st, n)
         st = self._merge(self.st, cur, n)  # smoothed as far as the solver holds the rounds
         for j in np.nonzero(problem.active & ~problem.known)[0]:  # the current speaker segment's
             st.speakers_m[j] = self.speaker(int(j))
             if problem.latency_free[j]:
                 st.latency_m[j] = self.isam.calculateEstimateDouble(self._rekey.get(D(int(j)), D(int(j))))
-        new, moved, ambiguous = resolve_mirrors(problem, st, n, cur, lambda v: self._solve_all(v, n),
+        new, moved, ambiguous = resolve_mirrors(problem, st, n, cur,
+                                                lambda v: self._solve_all(v, n, "iSAM2 mirror check"),
                                                 self.graph_all.error, optimal=False)
         self.mirror_moves += len(moved)
         if new is not cur:  # solved in batch (both sides compared at their optima): a new solver there
+            self.mirror_resolves += 1
             self._restart(new, n)
             self.read_round(self.st, n - 1)  # the new solver's estimate of the latest round, as after a re-bootstrap
+        self._mirror_ambiguous = ambiguous
         return ambiguous
 
     def _grown(self, n: int) -> State:
@@ -582,14 +586,13 @@ class Isam2Tracker:
 
     def _resolve_all(self, cur: gtsam.Values, n: int) -> None:
         """A batch solve of every factor so far from ``cur``, and a new solver at its optimum."""
-        self._restart(self._solve_all(cur, n), n)
+        self._restart(self._solve_all(cur, n, "iSAM2 re-solve"), n)
 
-    def _solve_all(self, cur: gtsam.Values, n: int) -> gtsam.Values:
-        """The optimum of every factor so far (rounds [0, n)), by LM from ``cur``."""
+    def _solve_all(self, cur: gtsam.Values, n: int, what: str) -> gtsam.Values:
+        """The optimum of every factor so far (rounds [0, n)), by LM from ``cur`` (``what``: for its messages)."""
         problem = self.problem
-        st = problem.state(cur, n, self.st)
         return levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
-                                   lambda: problem.weak_priors(st, n, 10.0), "iSAM2 re-bootstrap",
+                                   lambda: problem.weak_priors(problem.state(cur, n, self.st), n, 10.0), what,
                                    converged_m=CONVERGED_M)[0]
 
     def _restart(self, cur: gtsam.Values, n: int) -> None:
@@ -831,7 +834,7 @@ class Isam2Tracker:
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
                 "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
                 "final_iterations": self.final_iterations_run,
-                "mirror_moves": self.mirror_moves, **self.mirror_info,
+                "mirror_moves": self.mirror_moves, "mirror_resolves": self.mirror_resolves, **self.mirror_info,
                 **update_stats(self.update_ms),
                 "update_cpu_ms": update_stats(self.update_cpu_ms)["update_ms"],
                 "predict_ms_median": float(np.median(self.predict_ms)) if self.predict_ms else 0.0}

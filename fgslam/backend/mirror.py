@@ -30,10 +30,11 @@ from typing import Callable
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L
+from gtsam.symbol_shorthand import D, L
 
 from fgslam.backend.graph import Problem, State
-from fgslam.backend.init import _sensor_positions, refine_ring
+from fgslam.backend.init import refine_ring, sensor_positions
+from fgslam.errors import SolverError
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[int, np
     """
     r = problem.rounds
     m_all = problem.m_idx[r.round_idx[problem.m_idx] < n]
-    path = _sensor_positions(problem, st, m_all[::-(-len(m_all) // MAX_ARRIVALS)])
+    path = sensor_positions(problem, st, m_all[::-(-len(m_all) // MAX_ARRIVALS)])
     spread = np.linalg.svd(path - path.mean(0), compute_uv=False)
     log.debug("mirror check on %d rounds: the path's spread across its plane is %.3f of its largest", n,
               spread[-1] / spread[0])
@@ -84,7 +85,7 @@ def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[int, np
         if len(m) < problem.cfg.min_speaker_arrivals:
             continue
         m = m[::-(-len(m) // MAX_ARRIVALS)]
-        p = _sensor_positions(problem, st, m)
+        p = sensor_positions(problem, st, m)
         z = r.range_m[m] - st.bias_m[r.round_idx[m]]
         if problem.latency_free[j]:
             basis = np.ones((len(m), 1))  # the latency, fitted with the position
@@ -100,9 +101,9 @@ def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[int, np
         log.debug("mirror check of '%s' on %d rounds: %s (mirror fit %s), path-fixed gain %.1f",
                   problem.ds.speakers[j].id, n, np.round(here[0], 3), np.round(there[0], 3), gain)
         if np.linalg.norm(there[0] - here[0]) > h:
-            lat = float(there[1][0]) if problem.latency_free[j] else float(st.latency_m[j])
-            out.append((gain, int(j), there[0], lat))
-    return [(j, pos, lat) for _, j, pos, lat in sorted(out, key=lambda c: -c[0])]
+            latency_m = float(there[1][0]) if problem.latency_free[j] else float(st.latency_m[j])
+            out.append((gain, int(j), there[0], latency_m))
+    return [(j, pos_m, latency_m) for _, j, pos_m, latency_m in sorted(out, key=lambda c: -c[0])]
 
 
 def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
@@ -113,15 +114,19 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
     Parameters
     ----------
     problem : Problem
+        The measurements and model.
     st : State
-        The solved estimate of rounds [0, n), as ``values``.
+        The estimate of rounds [0, n) that ``values`` holds.
     n : int
+        Rounds [0, n) are checked.
     values : gtsam.Values
         The solution the check starts from (every speaker segment's variable is moved with its speaker).
     solve : callable
-        Values -> the optimum of the graph from there (the solver's own LM).
+        Values -> the optimum of the graph from there (the solver's own LM); a ``SolverError`` skips the
+        candidate.
     error : callable
-        Values -> the graph's error (half its chi-square).
+        Values -> the graph's error (half the sum of the robust kernels of the whitened residuals: a
+        chi-square where the residuals are inliers).
     optimal : bool
         ``values`` is the graph's optimum; otherwise it is solved first where
         there is a candidate, so that both sides are compared at their optima.
@@ -133,43 +138,73 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
         optimum it was compared at, or that with the moved speakers on their
         mirror side.
     moved, ambiguous : list of int
-        The speakers moved; those whose side the arrivals do not decide.
+        The speakers now on their mirror side; those whose side the arrivals do not decide.
     """
-    moved, ambiguous = [], []
     candidates = mirror_candidates(problem, st, n)
     if not candidates:
-        return values, moved, ambiguous
-    best = values if optimal else solve(values)
+        return values, [], []
+    try:
+        best = values if optimal else solve(values)
+    except SolverError as exc:
+        log.info("mirror check not solvable (%s); skipped", exc)
+        return values, [], []
     best_err = error(best)
-    for j, pos, lat in candidates:
-        sid = problem.ds.speakers[j].id
-        cand = solve(_with_speaker(best, problem, j, pos, lat))
-        at = np.asarray(cand.atPoint2(L(j)) if problem.d == 2 else cand.atPoint3(L(j)))
-        if np.linalg.norm(at - pos) > np.linalg.norm(at - st.speakers_m[j]):
+    ambiguous = []
+    for j, pos_m, latency_m in candidates:
+        here_m = _speaker(best, problem, j)
+        if np.linalg.norm(here_m - pos_m) < np.linalg.norm(here_m - st.speakers_m[j]):
+            continue  # solving ``values`` already took it across
+        try:
+            cand = solve(_with_speaker(best, problem, j, pos_m, latency_m))
+        except SolverError as exc:
+            log.info("mirror side of '%s' not solvable (%s); it stays", problem.ds.speakers[j].id, exc)
+            continue
+        at_m = _speaker(cand, problem, j)
+        if np.linalg.norm(at_m - pos_m) > np.linalg.norm(at_m - here_m):
             continue  # the solve went back across: one solution
         gain = 2.0 * (best_err - error(cand))
-        log.debug("mirror side of '%s': graph optimum lower by %.1f range variances", sid, gain)
+        log.debug("mirror side of '%s': graph optimum lower by %.1f range variances",
+                  problem.ds.speakers[j].id, gain)
         if gain > MIN_GAIN_SIGMA2:
-            log.info("speaker '%s': moved to the mirror side of the path, %s -> %s m (chi-square lower by %.0f)",
-                     sid, np.round(st.speakers_m[j], 3), np.round(at, 3), gain)
             best, best_err = cand, error(cand)
-            moved.append(j)
-        elif gain > -MIN_GAIN_SIGMA2 and np.linalg.norm(at - st.speakers_m[j]) > AMBIGUOUS_M:
+        elif gain > -MIN_GAIN_SIGMA2 and np.linalg.norm(at_m - here_m) > AMBIGUOUS_M:
             ambiguous.append(j)
+    moved = []
+    for j, pos_m, _ in candidates:
+        now_m = _speaker(best, problem, j)
+        if np.linalg.norm(now_m - pos_m) < np.linalg.norm(now_m - st.speakers_m[j]):
+            log.info("speaker '%s': moved to the mirror side of the path, %s -> %s m", problem.ds.speakers[j].id,
+                     np.round(st.speakers_m[j], 3), np.round(now_m, 3))
+            moved.append(j)
     return best, moved, ambiguous
 
 
-def _with_speaker(values: gtsam.Values, problem: Problem, j: int, pos: np.ndarray, lat: float) -> gtsam.Values:
-    """A copy of ``values`` with every variable of speaker ``j`` (each segment's L, D) at ``pos``, ``lat``."""
+def _speaker(values: gtsam.Values, problem: Problem, j: int) -> np.ndarray:
+    """Speaker ``j``'s position in ``values``, (d,) m."""
+    return np.asarray(values.atPoint2(L(j)) if problem.d == 2 else values.atPoint3(L(j)))
+
+
+def _with_speaker(values: gtsam.Values, problem: Problem, j: int, pos_m: np.ndarray, latency_m: float
+                  ) -> gtsam.Values:
+    """A copy of ``values`` with speaker ``j`` at ``pos_m`` with latency ``latency_m``.
+
+    Every speaker segment's L and D of ``j`` move, and with its latency
+    estimated the per-round combined offsets C = B + D shift with D (their
+    links are exact: a candidate with the old C started 1e8 off the optimum).
+    """
     out = gtsam.Values(values)
+    shift_m = latency_m - values.atDouble(D(j)) if values.exists(D(j)) else 0.0
     for key in out.keys():
         sym = gtsam.Symbol(key)
         if sym.index() % problem.J != j:
             continue
-        if chr(sym.chr()) == "l":
-            out.update(key, np.asarray(pos, dtype=float))
-        elif chr(sym.chr()) == "d":
-            out.update(key, float(lat))
+        c = chr(sym.chr())
+        if c == "l":
+            out.update(key, np.asarray(pos_m, dtype=float))
+        elif c == "d":
+            out.update(key, float(latency_m))
+        elif c == "c":
+            out.update(key, out.atDouble(key) + shift_m)
     return out
 
 

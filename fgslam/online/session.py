@@ -327,6 +327,8 @@ class OnlineSession:
                 "bootstrap_s": self.bootstrap_s, "dropped_rounds": self.dropped_rounds,
                 "error_final": lm["error_final"] if polish else tracker.graph_all.error(result),
                 "final_polish": polish}
+        if polish:  # the polish's mirror check decides what is written
+            info["mirror_ambiguous"] = lm.get("mirror_ambiguous", [])
         if not polish:
             marg = tracker.speaker_sigmas()
             if self.gcfg.pose_covariance and self.lag_s <= 0:
