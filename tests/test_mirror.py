@@ -6,6 +6,7 @@ S3 the least-squares solve cannot bring back from its mirror image by itself). T
   back to within ``BACK_TOL_M`` = 2 cm of where it was; a speaker on the right side is not moved;
 - a path at one height (z = 0.8 m): batch and iSAM2 name every unknown speaker ambiguous, and each is within
   ``FLAT_TOL_M`` = 10 cm of the truth or of its mirror image (from a flat path heights are weakly determined);
+- batch on seed 6, whose initialisation leaves S3 mirrored: every speaker within ``SPEAKER_TOL_M``;
 - iSAM2 (30 s and 5 s lag) bootstrapped with S3 mirrored (its batch bootstrap stays there, 15 s of path)
   has every unknown speaker within ``SPEAKER_TOL_M`` = 5 cm of the truth after the first check, 10 s later
   (without the check: metres off), and none reported ambiguous at the finish;
@@ -100,6 +101,15 @@ def test_a_flat_path_leaves_the_side_undecided_and_says_so(caplog):
             assert min(np.linalg.norm(est.speakers[sid] - truth), np.linalg.norm(est.speakers[sid] - image)) \
                 < FLAT_TOL_M
     assert "its side of that plane is a guess" in caplog.text
+
+
+def test_batch_moves_a_speaker_its_initialisation_left_mirrored():
+    """Seed 6: the ring search puts S3 at z = 0.2 m (truth 1.78 m), the first LM keeps it there (1.6 m off)."""
+    ds, _ = make_dataset(SyntheticConfig(seed=6, dimension=3, n_speakers=6, known_speakers=2, duration_s=40.0))
+    est = solve.solve_batch(ds, {})
+    for sid, truth in ds.truth.speakers.items():
+        assert np.linalg.norm(est.speakers[sid] - truth) < SPEAKER_TOL_M
+    assert est.info["mirror_ambiguous"] == []
 
 
 @pytest.mark.parametrize("lag_s", [30.0, 5.0])

@@ -39,7 +39,7 @@ from gtsam.symbol_shorthand import B, D, L, S, X
 from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
 from fgslam.backend.measurements import Columns
-from fgslam.backend.mirror import resolve_mirrors, warn_ambiguous
+from fgslam.backend.mirror import EXPLORE_CONVERGED_M, resolve_mirrors, warn_ambiguous
 from fgslam.backend.optimize import largest_change, levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
 
@@ -58,6 +58,10 @@ FINAL_PATIENCE = 3
 #: the unknown speakers' mirror check (:func:`~fgslam.backend.mirror.resolve_mirrors`) runs this many seconds
 #: of rounds after the bootstrap, then each time the recording has doubled, and at the finish
 MIRROR_CHECK_S = 10.0
+#: while tracking, the mirror check solves only candidates whose path-fixed refit is at most this many range
+#: variances worse (each solve is a batch solve of every round so far: 0.4-1 s at 25 s of 3D rounds); the
+#: finish tries every candidate (a right side was up to 2300 worse there, with another speaker metres off)
+TRACKING_PATH_GAIN = 250.0
 TIE_SIGMA_M = 1e-5  #: sigma of the equality between a speaker's (or latency's) variables of consecutive segments
 
 
@@ -219,7 +223,7 @@ class Isam2Tracker:
         self.refit_passes = 0
         self.final_iterations_run = 0  # forced relinearisations run by :meth:`finish`
         self.mirror_moves = 0  # speakers moved to the mirror side of the path (:meth:`_check_mirrors`)
-        self.mirror_resolves = 0  # batch solves of every round so far by the mirror check, and restarts
+        self.mirror_resolves = 0  # restarts at a batch solve of every round so far after a mirror move
         self._mirror_next_s = np.inf  # round time of the next mirror check, s
         self._mirror_n, self._mirror_ambiguous = 0, []  # rounds of the last check, its ambiguous speakers
         self.mirror_info: dict = {}  # the finish's check: ``mirror_ambiguous``
@@ -330,19 +334,21 @@ class Isam2Tracker:
         if problem.rounds.t_s[i] >= self._mirror_next_s:
             self._check_mirrors(i + 1)
 
-    def _check_mirrors(self, n: int) -> list[int]:
+    def _check_mirrors(self, n: int, final: bool = False) -> list[int]:
         """Move speakers to the mirror side of the path where rounds [0, n) say so; re-solve then.
 
         The bootstrap window's path is often too flat to tell a speaker from its
         mirror image (:mod:`fgslam.backend.mirror`); once the path has left its
         plane the arrivals decide, and a speaker on the wrong side cannot cross
         it by iSAM2's small steps. Where the mirror side is a candidate, every
-        factor so far is solved in batch from both sides, and iSAM2 restarts at
-        the better optimum (``info["mirror_moves"]`` counts the moves,
-        ``info["mirror_resolves"]`` the batch solves and restarts). The next check
+        factor so far is solved in batch from both sides, and when a speaker
+        moves iSAM2 restarts at that optimum (``info["mirror_moves"]`` counts the
+        moves, ``info["mirror_resolves"]`` the restarts). The next check
         comes when the recording has doubled (a path that grows adds sides to
-        tell apart): a few checks, each reading the whole estimate. Returns the
-        speakers whose side the arrivals do not decide.
+        tell apart): a few checks, each reading the whole estimate; while
+        tracking only likely candidates are solved (``TRACKING_PATH_GAIN``),
+        ``final``: every one. Returns the speakers whose side the arrivals do
+        not decide.
         """
         problem = self.problem
         t0 = float(problem.rounds.t_s[0])
@@ -356,11 +362,11 @@ class Isam2Tracker:
             st.speakers_m[j] = self.speaker(int(j))
             if problem.latency_free[j]:
                 st.latency_m[j] = self.isam.calculateEstimateDouble(self._rekey.get(D(int(j)), D(int(j))))
-        new, moved, ambiguous = resolve_mirrors(problem, st, n, cur,
-                                                lambda v: self._solve_all(v, n, "iSAM2 mirror check"),
-                                                self.graph_all.error, optimal=False)
+        new, moved, ambiguous = resolve_mirrors(
+            problem, st, n, cur, lambda v: self._solve_all(v, n, "iSAM2 mirror check", EXPLORE_CONVERGED_M),
+            self.graph_all.error, optimal=False, min_path_gain=-np.inf if final else -TRACKING_PATH_GAIN)
         self.mirror_moves += len(moved)
-        if new is not cur:  # solved in batch (both sides compared at their optima): a new solver there
+        if moved:  # a new solver at the batch optimum with the moved speakers (else iSAM2 keeps its own)
             self.mirror_resolves += 1
             self._restart(new, n)
             self.read_round(self.st, n - 1)  # the new solver's estimate of the latest round, as after a re-bootstrap
@@ -427,7 +433,7 @@ class Isam2Tracker:
         iterations left the estimate up to 1-3 cm short of its optimum.
         """
         n = self.n_rounds
-        warn_ambiguous(self.problem, self._check_mirrors(n), self.mirror_info)
+        warn_ambiguous(self.problem, self._check_mirrors(n, final=True), self.mirror_info)
         # fixed lag: speakers that moved on after rounds left the window are solved again in batch, so that
         # the noise refit starts from the optimum, and again after it, so that the smoother ends linearised
         # near the optimum; iSAM2's own iterations before the refit too: the batch fits the model at its
@@ -588,12 +594,12 @@ class Isam2Tracker:
         """A batch solve of every factor so far from ``cur``, and a new solver at its optimum."""
         self._restart(self._solve_all(cur, n, "iSAM2 re-solve"), n)
 
-    def _solve_all(self, cur: gtsam.Values, n: int, what: str) -> gtsam.Values:
+    def _solve_all(self, cur: gtsam.Values, n: int, what: str, converged_m: float = CONVERGED_M) -> gtsam.Values:
         """The optimum of every factor so far (rounds [0, n)), by LM from ``cur`` (``what``: for its messages)."""
         problem = self.problem
         return levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
                                    lambda: problem.weak_priors(problem.state(cur, n, self.st), n, 10.0), what,
-                                   converged_m=CONVERGED_M)[0]
+                                   converged_m=converged_m)[0]
 
     def _restart(self, cur: gtsam.Values, n: int) -> None:
         """A new solver of every factor so far at ``cur`` (an optimum of them)."""

@@ -47,6 +47,9 @@ MIN_GAIN_SIGMA2 = 25.0
 FLAT_RATIO = 0.25
 #: two equally good sides closer than this are not reported as ambiguous (a speaker near the path's plane)
 AMBIGUOUS_M = 0.1
+#: the exploratory solves (each side's optimum) stop this close to it: the comparison is of optima metres
+#: apart, and a millimetre cost 3D online 1.7 s of one update at the first check
+EXPLORE_CONVERGED_M = 0.01
 #: arrivals per speaker the path-fixed refit uses at most (evenly spread over the rounds): it decides between
 #: two points metres apart, and at an hour of rounds the refits would cost 0.1 s
 MAX_ARRIVALS = 3000
@@ -61,15 +64,16 @@ def reflect(s_m: np.ndarray, p_m: np.ndarray) -> np.ndarray:
     return s_m - 2.0 * ((s_m - centre) @ normal) * normal
 
 
-def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[int, np.ndarray, float]]:
+def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[float, int, np.ndarray, float]]:
     """Step 1: unknown speakers whose mirror side is worth a solve, path of rounds [0, n) fixed, best first.
 
     None unless the path is flat (``FLAT_RATIO``). Each active speaker without
     a known position is refitted (robust, path and per-round offsets of ``st``
     fixed, its latency free where it is estimated) from where it is and from
-    its mirror image across the path's best-fitting plane. Returns (speaker,
-    mirror fit position (d,) m, its latency m) where the mirror fit is another
-    point, ordered by how much lower its residuals are.
+    its mirror image across the path's best-fitting plane. Returns (gain: how
+    much lower the mirror fit's truncated squared residuals are, in the
+    speaker's range variances; speaker; mirror fit position (d,) m; its latency
+    m) where the mirror fit is another point, highest gain first.
     """
     r = problem.rounds
     m_all = problem.m_idx[r.round_idx[problem.m_idx] < n]
@@ -103,12 +107,12 @@ def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[int, np
         if np.linalg.norm(there[0] - here[0]) > h:
             latency_m = float(there[1][0]) if problem.latency_free[j] else float(st.latency_m[j])
             out.append((gain, int(j), there[0], latency_m))
-    return [(j, pos_m, latency_m) for _, j, pos_m, latency_m in sorted(out, key=lambda c: -c[0])]
+    return sorted(out, key=lambda c: -c[0])
 
 
 def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
                     solve: Callable[[gtsam.Values], gtsam.Values], error: Callable[[gtsam.Values], float],
-                    optimal: bool = True) -> tuple[gtsam.Values, list[int], list[int]]:
+                    optimal: bool = True, min_path_gain: float = -np.inf) -> tuple[gtsam.Values, list[int], list[int]]:
     """Move speakers to the mirror side of the path where the arrivals say so (module docstring).
 
     Parameters
@@ -130,6 +134,10 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
     optimal : bool
         ``values`` is the graph's optimum; otherwise it is solved first where
         there is a candidate, so that both sides are compared at their optima.
+    min_path_gain : float
+        Candidates whose path-fixed refit (step 1) is worse than this many
+        range variances are not solved (a cheap check while tracking; the
+        finish and the batch try every candidate).
 
     Returns
     -------
@@ -140,7 +148,8 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
     moved, ambiguous : list of int
         The speakers now on their mirror side; those whose side the arrivals do not decide.
     """
-    candidates = mirror_candidates(problem, st, n)
+    candidates = [(j, pos_m, latency_m) for gain, j, pos_m, latency_m in mirror_candidates(problem, st, n)
+                  if gain >= min_path_gain]
     if not candidates:
         return values, [], []
     try:

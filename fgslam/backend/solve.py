@@ -22,7 +22,7 @@ from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import (CONVERGED_M, Isam2Config, Isam2Tracker, bootstrap_window, refit_model,
                                   refit_passes)
 from fgslam.backend.measurements import build_rounds
-from fgslam.backend.mirror import resolve_mirrors, warn_ambiguous
+from fgslam.backend.mirror import EXPLORE_CONVERGED_M, resolve_mirrors, warn_ambiguous
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import SolverError
 from fgslam.estimate import Estimate
@@ -113,7 +113,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     # a speaker on the wrong side of a flat path: the graph solved again from its mirror side
     result, moved, ambiguous = resolve_mirrors(problem, final, K, result, lambda v: levenberg_marquardt(
         graph, v, gcfg.max_iterations, gcfg.relative_tol, lambda: problem.weak_priors(final, K, 10.0),
-        "batch solve (mirror side)", ordering, CONVERGED_M)[0], graph.error)
+        "batch solve (mirror side)", ordering, EXPLORE_CONVERGED_M)[0], graph.error)
     warn_ambiguous(problem, ambiguous, info)
     if moved:
         info["error_final"] = graph.error(result)
