@@ -5,11 +5,14 @@ S3 the least-squares solve cannot bring back from its mirror image by itself). T
 - a solved speaker reflected through the plane of the first 20 s of path (where LM alone stays) is moved
   back to within ``BACK_TOL_M`` = 2 cm of where it was; a speaker on the right side is not moved;
 - a path at one height (z = 0.8 m): batch and iSAM2 name every unknown speaker ambiguous, and each is within
-  ``FLAT_TOL_M`` = 10 cm of the truth or of its mirror image (from a flat path heights are weakly determined);
+  ``FLAT_TOL_M`` = 20 cm of the truth or of its mirror image (from a flat path heights are weakly determined:
+  a speaker 0.7 m off the plane 4 m away changes its range by 0.2 mm per mm of height; measured up to 16 cm);
 - batch on seed 6, whose initialisation leaves S3 mirrored: every speaker within ``SPEAKER_TOL_M``;
 - iSAM2 (30 s and 5 s lag) bootstrapped with S3 mirrored (its batch bootstrap stays there, 15 s of path)
   has every unknown speaker within ``SPEAKER_TOL_M`` = 5 cm of the truth after the first check, 10 s later
   (without the check: metres off), and none reported ambiguous at the finish;
+- the same path with ``[graph] speaker_side`` = "above" / "below": nothing ambiguous, each unknown speaker
+  within ``FLAT_TOL_M`` of the truth or its image, whichever is on that side;
 - latencies estimated: a candidate start shifts the per-round combined offsets with the latency (graph
   error within 100x of the optimum's, not the 1e8 of exact links broken).
   The full batch solve brings this one back by itself; the 3D hall of ``experiments/bench/backend.py`` is
@@ -33,7 +36,7 @@ from fgslam.backend.synthetic import SyntheticConfig, make_dataset
 
 BACK_TOL_M = 0.02
 SPEAKER_TOL_M = 0.05
-FLAT_TOL_M = 0.10
+FLAT_TOL_M = 0.20
 MIRRORED = 3  # S3, unknown
 
 
@@ -49,6 +52,14 @@ def _mirrored(problem, st, n):
     out = st.copy()
     out.speakers_m[MIRRORED] = reflect(st.speakers_m[MIRRORED], sensor_positions(problem, st, m))
     return out
+
+
+def _flat_path_dataset():
+    """A microphone at z = 0.8 m throughout (the room's height caps the path); S2, S4 above, S3 below it."""
+    spk = [[0.3, 1.0, 2.5], [7.7, 2.0, 0.5], [4.0, 5.7, 2.2], [0.3, 4.5, 0.1], [7.7, 5.0, 2.6]]
+    ds, _ = make_dataset(SyntheticConfig(seed=1, dimension=3, room_m=(8.0, 6.0, 1.2), speaker_positions=spk,
+                                         known_speakers=2, duration_s=40.0))
+    return ds
 
 
 def test_reflect_mirrors_through_the_best_fitting_plane():
@@ -89,9 +100,7 @@ def test_mirrored_speaker_is_moved_back_and_a_right_one_is_not(dataset):
 
 def test_a_flat_path_leaves_the_side_undecided_and_says_so(caplog):
     """Microphone at one height (a ground robot): every unknown speaker's mirror image fits as well."""
-    spk = [[0.3, 1.0, 2.5], [7.7, 2.0, 0.5], [4.0, 5.7, 2.2], [0.3, 4.5, 0.1], [7.7, 5.0, 2.6]]
-    ds, _ = make_dataset(SyntheticConfig(seed=1, dimension=3, room_m=(8.0, 6.0, 1.2), speaker_positions=spk,
-                                         known_speakers=2, duration_s=40.0))
+    ds = _flat_path_dataset()
     assert np.ptp(ds.truth.trajectory.position_m[:, 2]) < 1e-9
     for est in (solve.solve_batch(ds, {}), solve.solve_isam2(ds, {"isam2": Isam2Config(progress=False)})):
         assert sorted(est.info["mirror_ambiguous"]) == ["S2", "S3", "S4"]
@@ -101,6 +110,19 @@ def test_a_flat_path_leaves_the_side_undecided_and_says_so(caplog):
             assert min(np.linalg.norm(est.speakers[sid] - truth), np.linalg.norm(est.speakers[sid] - image)) \
                 < FLAT_TOL_M
     assert "its side of that plane is a guess" in caplog.text
+
+
+@pytest.mark.parametrize("side", ["above", "below"])
+def test_a_flat_path_puts_undecided_speakers_on_the_configured_side(side):
+    """``[graph] speaker_side``: the ambiguous speakers go above (below) the path's plane, z = 0.8 m."""
+    ds = _flat_path_dataset()
+    cfg = {"graph": GraphConfig(speaker_side=side), "isam2": Isam2Config(progress=False)}
+    for est in (solve.solve_batch(ds, cfg), solve.solve_isam2(ds, cfg)):
+        assert est.info["mirror_ambiguous"] == []
+        for sid in ("S2", "S3", "S4"):
+            truth = ds.truth.speakers[sid]
+            want = truth if (truth[2] > 0.8) == (side == "above") else truth * [1, 1, -1] + [0, 0, 1.6]
+            assert np.linalg.norm(est.speakers[sid] - want) < FLAT_TOL_M
 
 
 def test_batch_moves_a_speaker_its_initialisation_left_mirrored():

@@ -81,6 +81,10 @@ class GraphConfig:
     motion_accel_psd_m2ps3: float = 1.5
     min_speaker_arrivals: int = 10
     max_speaker_sigma_m: float = 1.0
+    #: 3D: where the arrivals cannot tell a speaker from its mirror image through the plane of a flat path
+    #: (a microphone at one height), put it "above" (+z) or "below" that plane; "": leave it where the
+    #: solve put it and warn (docs/backend.md, "Mirror images")
+    speaker_side: Literal["", "above", "below"] = ""
     max_iterations: int = 100
     relative_tol: float = 1e-3
     pose_covariance: bool = False

@@ -19,8 +19,9 @@ smallest spread below ``FLAT_RATIO`` of its largest; a 2D loop never is):
    favoured a wrong S2 by 2300); it only orders the candidates;
 2. the whole graph is solved again from the mirror side, and the speaker moves
    when that optimum is decisively lower; within that margin either way, and
-   more than ``AMBIGUOUS_M`` apart, the speaker is *ambiguous* (its side of the
-   path is a guess, reported).
+   more than ``AMBIGUOUS_M`` apart, the speaker is *ambiguous*: its side of the
+   path is a guess, reported, unless ``[graph] speaker_side`` (3D) puts it
+   "above" or "below" the plane.
 """
 
 from __future__ import annotations
@@ -57,10 +58,17 @@ MAX_ARRIVALS = 3000
 TRUNCATE_SIGMA = 3.0
 
 
-def reflect(s_m: np.ndarray, p_m: np.ndarray) -> np.ndarray:
-    """``s_m`` (d,) mirrored across the best-fitting hyperplane (3D: plane, 2D: line) of the points ``p_m`` (n, d)."""
+def plane(p_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Best-fitting hyperplane (3D: plane, 2D: line) of the points ``p_m`` (n, d): centre (d,) m, unit normal (d,)
+    (pointing to +z in 3D)."""
     centre = p_m.mean(0)
     normal = np.linalg.svd(p_m - centre, full_matrices=False)[2][-1]
+    return centre, (-normal if normal[-1] < 0 else normal)
+
+
+def reflect(s_m: np.ndarray, p_m: np.ndarray) -> np.ndarray:
+    """``s_m`` (d,) mirrored across the best-fitting hyperplane of the points ``p_m`` (n, d) (:func:`plane`)."""
+    centre, normal = plane(p_m)
     return s_m - 2.0 * ((s_m - centre) @ normal) * normal
 
 
@@ -159,6 +167,9 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
         return values, [], []
     best_err = error(best)
     ambiguous = []
+    side = {"above": 1.0, "below": -1.0}.get(problem.cfg.speaker_side) if problem.d == 3 else None
+    m = problem.m_idx[problem.rounds.round_idx[problem.m_idx] < n]
+    centre, normal = plane(sensor_positions(problem, st, m[::-(-len(m) // MAX_ARRIVALS)]))
     for j, pos_m, latency_m in candidates:
         here_m = _speaker(best, problem, j)
         if np.linalg.norm(here_m - pos_m) < np.linalg.norm(here_m - st.speakers_m[j]):
@@ -174,9 +185,15 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
         gain = 2.0 * (best_err - error(cand))
         log.debug("mirror side of '%s': graph optimum lower by %.1f range variances",
                   problem.ds.speakers[j].id, gain)
-        if gain > MIN_GAIN_SIGMA2:
+        undecided = abs(gain) <= MIN_GAIN_SIGMA2 and np.linalg.norm(at_m - here_m) > AMBIGUOUS_M
+        wrong_side = side is not None and side * ((here_m - centre) @ normal) < 0 < side * ((at_m - centre) @ normal)
+        if undecided and wrong_side:
+            log.info("speaker '%s': its side of the path's plane from [graph] speaker_side = %r",
+                     problem.ds.speakers[j].id, problem.cfg.speaker_side)
             best, best_err = cand, error(cand)
-        elif gain > -MIN_GAIN_SIGMA2 and np.linalg.norm(at_m - here_m) > AMBIGUOUS_M:
+        elif gain > MIN_GAIN_SIGMA2:
+            best, best_err = cand, error(cand)
+        elif undecided and side is None:
             ambiguous.append(j)
     moved = []
     for j, pos_m, _ in candidates:
@@ -223,4 +240,5 @@ def warn_ambiguous(problem: Problem, ambiguous: list[int], info: dict) -> None:
     info["mirror_ambiguous"] = ids
     for sid in ids:
         log.warning("speaker '%s': its mirror image through the plane of the path fits the arrivals as well; "
-                    "its side of that plane is a guess (only a path that leaves the plane can tell)", sid)
+                    "its side of that plane is a guess (only a path that leaves the plane can tell, or "
+                    "[graph] speaker_side = \"above\" / \"below\" in 3D)", sid)
