@@ -5,14 +5,16 @@ S3 the least-squares solve cannot bring back from its mirror image by itself). T
 - a solved speaker reflected through the plane of the first 20 s of path (where LM alone stays) is moved
   back to within ``BACK_TOL_M`` = 2 cm of where it was; a speaker on the right side is not moved;
 - a path at one height (z = 0.8 m): batch and iSAM2 name every unknown speaker ambiguous, and each is within
-  ``FLAT_TOL_M`` = 20 cm of the truth or of its mirror image (from a flat path heights are weakly determined:
-  a speaker 0.7 m off the plane 4 m away changes its range by 0.2 mm per mm of height; measured up to 16 cm);
+  ``FLAT_TOL_M`` = 10 cm of the truth or of its mirror image (measured 6-7 cm: from a flat path heights are
+  weakly determined, a speaker 0.7 m off the plane 4 m away changes its range by 0.2 mm per mm of height);
+  and when the last round's update already ran a (filtered) check, the finish still checks every candidate;
 - batch on seed 6, whose initialisation leaves S3 mirrored: every speaker within ``SPEAKER_TOL_M``;
 - iSAM2 (30 s and 5 s lag) bootstrapped with S3 mirrored (its batch bootstrap stays there, 15 s of path)
   has every unknown speaker within ``SPEAKER_TOL_M`` = 5 cm of the truth after the first check, 10 s later
   (without the check: metres off), and none reported ambiguous at the finish;
 - the same path with ``[graph] speaker_side`` = "above" / "below": nothing ambiguous, each unknown speaker
-  within ``FLAT_TOL_M`` of the truth or its image, whichever is on that side;
+  within ``SIDE_TOL_M`` = 20 cm of the truth or its image, whichever is on that side (measured up to 16 cm:
+  with every speaker below, S3's height settles 15 cm lower; the sides are 1.4-3.6 m apart);
 - latencies estimated: a candidate start shifts the per-round combined offsets with the latency (graph
   error within 100x of the optimum's, not the 1e8 of exact links broken).
   The full batch solve brings this one back by itself; the 3D hall of ``experiments/bench/backend.py`` is
@@ -36,7 +38,8 @@ from fgslam.backend.synthetic import SyntheticConfig, make_dataset
 
 BACK_TOL_M = 0.02
 SPEAKER_TOL_M = 0.05
-FLAT_TOL_M = 0.20
+FLAT_TOL_M = 0.10
+SIDE_TOL_M = 0.20
 MIRRORED = 3  # S3, unknown
 
 
@@ -104,12 +107,32 @@ def test_a_flat_path_leaves_the_side_undecided_and_says_so(caplog):
     assert np.ptp(ds.truth.trajectory.position_m[:, 2]) < 1e-9
     for est in (solve.solve_batch(ds, {}), solve.solve_isam2(ds, {"isam2": Isam2Config(progress=False)})):
         assert sorted(est.info["mirror_ambiguous"]) == ["S2", "S3", "S4"]
+        assert est.info["mirror_moves"] == 0 and est.info.get("mirror_resolves", 0) == 0  # no restart either
         for sid in ("S2", "S3", "S4"):  # the truth or its mirror image through the path's plane, z = 0.8 m
             truth = ds.truth.speakers[sid]
             image = truth * [1, 1, -1] + [0, 0, 1.6]
             assert min(np.linalg.norm(est.speakers[sid] - truth), np.linalg.norm(est.speakers[sid] - image)) \
                 < FLAT_TOL_M
     assert "its side of that plane is a guess" in caplog.text
+
+
+def test_the_finish_checks_every_candidate_after_a_filtered_check_of_the_same_rounds(monkeypatch):
+    """The last round's update ran the tracking check (here filtering every candidate out); the finish does not
+    reuse it."""
+    monkeypatch.setattr(isam2_mod, "TRACKING_PATH_GAIN", -1e9)
+    ds = _flat_path_dataset()
+    gcfg, icfg, acfg = GraphConfig(), InitConfig(), Isam2Config(progress=False)
+    problem = solve.make_problem(ds, gcfg)
+    st, n = bootstrap_window(problem, icfg, acfg)
+    tracker = Isam2Tracker(problem, gcfg, icfg, acfg)
+    tracker.bootstrap(st, n)
+    i = n
+    while tracker._mirror_n[0] != i:  # up to the round whose update checks
+        tracker.add_round(i)
+        i += 1
+    assert tracker._mirror_ambiguous == []  # filtered
+    tracker.finish()
+    assert sorted(problem.ds.speakers[j].id for j in tracker._mirror_ambiguous) == ["S2", "S3", "S4"]
 
 
 @pytest.mark.parametrize("side", ["above", "below"])
@@ -122,7 +145,7 @@ def test_a_flat_path_puts_undecided_speakers_on_the_configured_side(side):
         for sid in ("S2", "S3", "S4"):
             truth = ds.truth.speakers[sid]
             want = truth if (truth[2] > 0.8) == (side == "above") else truth * [1, 1, -1] + [0, 0, 1.6]
-            assert np.linalg.norm(est.speakers[sid] - want) < FLAT_TOL_M
+            assert np.linalg.norm(est.speakers[sid] - want) < SIDE_TOL_M
 
 
 def test_batch_moves_a_speaker_its_initialisation_left_mirrored():
@@ -131,7 +154,7 @@ def test_batch_moves_a_speaker_its_initialisation_left_mirrored():
     est = solve.solve_batch(ds, {})
     for sid, truth in ds.truth.speakers.items():
         assert np.linalg.norm(est.speakers[sid] - truth) < SPEAKER_TOL_M
-    assert est.info["mirror_ambiguous"] == []
+    assert est.info["mirror_moves"] == 1 and est.info["mirror_ambiguous"] == []
 
 
 @pytest.mark.parametrize("lag_s", [30.0, 5.0])

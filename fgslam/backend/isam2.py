@@ -225,7 +225,9 @@ class Isam2Tracker:
         self.mirror_moves = 0  # speakers moved to the mirror side of the path (:meth:`_check_mirrors`)
         self.mirror_resolves = 0  # restarts at a batch solve of every round so far after a mirror move
         self._mirror_next_s = np.inf  # round time of the next mirror check, s
-        self._mirror_n, self._mirror_ambiguous = 0, []  # rounds of the last check, its ambiguous speakers
+        #: rounds of the last check and whether it tried every candidate, its ambiguous speakers
+        self._mirror_n: tuple[int, bool] = (0, False)
+        self._mirror_ambiguous: list[int] = []
         self.mirror_info: dict = {}  # the finish's check: ``mirror_ambiguous``
         self.frozen = 0  # rounds [0, frozen) read for the last time (marginalised, or about to be)
         #: speaker segments (full iSAM2 only): segment c > 0 holds L(c*J + j) and D(c*J + j) for L(j), D(j)
@@ -353,9 +355,9 @@ class Isam2Tracker:
         problem = self.problem
         t0 = float(problem.rounds.t_s[0])
         self._mirror_next_s = t0 + 2.0 * (float(problem.rounds.t_s[n - 1]) - t0)
-        if n == self._mirror_n:
-            return self._mirror_ambiguous  # the last update checked these rounds already
-        self._mirror_n = n
+        if self._mirror_n == (n, True) or self._mirror_n == (n, final):
+            return self._mirror_ambiguous  # these rounds were checked already (at least as thoroughly)
+        self._mirror_n = (n, final)
         cur = self.current(self.st, n)
         st = self._merge(self.st, cur, n)  # smoothed as far as the solver holds the rounds
         for j in np.nonzero(problem.active & ~problem.known)[0]:  # the current speaker segment's

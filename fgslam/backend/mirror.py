@@ -48,6 +48,8 @@ MIN_GAIN_SIGMA2 = 25.0
 FLAT_RATIO = 0.25
 #: two equally good sides closer than this are not reported as ambiguous (a speaker near the path's plane)
 AMBIGUOUS_M = 0.1
+#: ``[graph] speaker_side`` needs a horizontal plane: the z component of its normal at least this
+VERTICAL_NORMAL = 0.5
 #: the exploratory solves (each side's optimum) stop this close to it: the comparison is of optima metres
 #: apart, and a millimetre cost 3D online 1.7 s of one update at the first check
 EXPLORE_CONVERGED_M = 0.01
@@ -85,7 +87,7 @@ def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[float, 
     """
     r = problem.rounds
     m_all = problem.m_idx[r.round_idx[problem.m_idx] < n]
-    path = sensor_positions(problem, st, m_all[::-(-len(m_all) // MAX_ARRIVALS)])
+    path = _path(problem, st, n)
     spread = np.linalg.svd(path - path.mean(0), compute_uv=False)
     log.debug("mirror check on %d rounds: the path's spread across its plane is %.3f of its largest", n,
               spread[-1] / spread[0])
@@ -168,8 +170,11 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
     best_err = error(best)
     ambiguous = []
     side = {"above": 1.0, "below": -1.0}.get(problem.cfg.speaker_side) if problem.d == 3 else None
-    m = problem.m_idx[problem.rounds.round_idx[problem.m_idx] < n]
-    centre, normal = plane(sensor_positions(problem, st, m[::-(-len(m) // MAX_ARRIVALS)]))
+    centre, normal = plane(_path(problem, st, n)) if side is not None else (None, None)
+    if side is not None and abs(normal[2]) < VERTICAL_NORMAL:
+        log.warning("[graph] speaker_side = %r ignored: the path's plane is not horizontal (normal %s)",
+                    problem.cfg.speaker_side, np.round(normal, 2))
+        side = None
     for j, pos_m, latency_m in candidates:
         here_m = _speaker(best, problem, j)
         if np.linalg.norm(here_m - pos_m) < np.linalg.norm(here_m - st.speakers_m[j]):
@@ -193,8 +198,8 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
             best, best_err = cand, error(cand)
         elif gain > MIN_GAIN_SIGMA2:
             best, best_err = cand, error(cand)
-        elif undecided and side is None:
-            ambiguous.append(j)
+        elif undecided and (side is None or side * ((here_m - centre) @ normal) < 0):
+            ambiguous.append(j)  # (with a side: both optima on the wrong side of the whole path's plane)
     moved = []
     for j, pos_m, _ in candidates:
         now_m = _speaker(best, problem, j)
@@ -203,6 +208,12 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
                      np.round(st.speakers_m[j], 3), np.round(now_m, 3))
             moved.append(j)
     return best, moved, ambiguous
+
+
+def _path(problem: Problem, st: State, n: int) -> np.ndarray:
+    """Microphone positions at the arrivals of rounds [0, n), at most ``MAX_ARRIVALS`` evenly spread, (m, d) m."""
+    m = problem.m_idx[problem.rounds.round_idx[problem.m_idx] < n]
+    return sensor_positions(problem, st, m[::-(-len(m) // MAX_ARRIVALS)])
 
 
 def _speaker(values: gtsam.Values, problem: Problem, j: int) -> np.ndarray:

@@ -89,7 +89,8 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     ``frame`` is the state whose first pose fixes the gauge (:meth:`Problem.frame_factors`).
     After the first solve, a speaker that a flat path left on its mirror side is
     moved across (:func:`~fgslam.backend.mirror.resolve_mirrors`: LM from the
-    mirror side); speakers whose side the arrivals do not decide are named in
+    mirror side, then LM to convergence; ``info["mirror_moves"]``); speakers
+    whose side the arrivals do not decide are named in
     ``info["mirror_ambiguous"]`` (and a warning). Then
     (:func:`~fgslam.backend.isam2.refit_model`), without
     odometry the motion within each round is first taken from the solved track
@@ -115,8 +116,13 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         graph, v, gcfg.max_iterations, gcfg.relative_tol, lambda: problem.weak_priors(final, K, 10.0),
         "batch solve (mirror side)", ordering, EXPLORE_CONVERGED_M)[0], graph.error)
     warn_ambiguous(problem, ambiguous, info)
-    if moved:
-        info["error_final"] = graph.error(result)
+    info["mirror_moves"] = len(moved)
+    if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
+        result, info2 = levenberg_marquardt(graph, result, gcfg.max_iterations, gcfg.relative_tol,
+                                            lambda: problem.weak_priors(final, K, 10.0), "batch solve", ordering,
+                                            CONVERGED_M)
+        info["iterations"] += info2["iterations"]
+        info["error_final"] = info2["error_final"]
         final = problem.state(result, K, frame)
     for p in range(refit_passes(problem)):
         # without odometry first the motion within each round from the solved track (constant velocity); then
