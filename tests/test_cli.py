@@ -55,6 +55,9 @@ def test_scenario_file_and_flags(tmp_path):
     (["run"], "required: DATASET"),
     (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "online.block_size=0"],
      "[online] block_size = 0, expected at least 64"),
+    # refused before the stream opens (it used to come at the bootstrap, after a screenful of progress)
+    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "isam2.lag_s=0.1"],
+     "[isam2] lag_s = 0.1, expected 0 (full iSAM2) or at least 3 emission periods"),
 ])
 def test_bad_input_one_line_exit_2(args, expected):
     res = run_cli(*args)

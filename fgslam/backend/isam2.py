@@ -195,11 +195,7 @@ class Isam2Tracker:
     def __init__(self, problem: Problem, gcfg: GraphConfig, icfg: InitConfig, acfg: Isam2Config):
         self.problem, self.gcfg, self.acfg = problem, gcfg, acfg
         self.lag_s = acfg.lag_s
-        # the clock and velocity factors reach two rounds back: those must still be in the window
-        min_lag_s = MIN_LAG_PERIODS * problem.ds.emission.period_s
-        if 0 < self.lag_s < min_lag_s:
-            raise ConfigError(f"[isam2] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or at least "
-                              f"{MIN_LAG_PERIODS} emission periods ({min_lag_s:g} s)")
+        check_lag(acfg, problem.ds.emission.period_s)
         self.params = gtsam.ISAM2Params()
         self.params.setRelinearizeThreshold(relinearize_thresholds(problem.d, acfg))
         self.params.relinearizeSkip = acfg.relinearize_skip
@@ -854,6 +850,15 @@ class Isam2Tracker:
         out.position_m[:n], out.yaw_rad[:n], out.bias_m[:n] = new.position_m, new.yaw_rad, new.bias_m
         out.speakers_m, out.latency_m = new.speakers_m, new.latency_m
         return out
+
+
+def check_lag(acfg: Isam2Config, period_s: float) -> None:
+    """Refuse ``[isam2] lag_s`` shorter than the factors reach (``ConfigError``); 0 (full iSAM2) is fine."""
+    # the clock and velocity factors reach two rounds back: those must still be in the window
+    min_lag_s = MIN_LAG_PERIODS * period_s
+    if 0 < acfg.lag_s < min_lag_s:
+        raise ConfigError(f"[isam2] lag_s = {acfg.lag_s!r}, expected 0 (full iSAM2) or at least "
+                          f"{MIN_LAG_PERIODS} emission periods ({min_lag_s:g} s)")
 
 
 def refit_passes(problem: Problem) -> int:

@@ -38,7 +38,7 @@ import numpy as np
 
 from fgslam.backend.graph import GraphConfig, Problem
 from fgslam.backend.init import InitConfig
-from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window
+from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window, check_lag
 from fgslam.backend.measurements import Columns, Rounds, build_rounds
 from fgslam.backend.solve import batch_refine, estimate_from_state, marginals, round_ordering
 from fgslam.errors import ConfigError, SolverError
@@ -153,6 +153,7 @@ class OnlineSession:
         ocfg: OnlineConfig = sections.get("online") or OnlineConfig()
         # the solver is [isam2]'s (fixed lag by default: bounded update cost on a stream of any length)
         self.acfg: Isam2Config = sections.get("isam2") or Isam2Config()
+        check_lag(self.acfg, ds.emission.period_s)  # before the stream opens, not at the bootstrap
         self.ds = replace(ds, arrivals=None, odometry=None)
         self.odometry = odometry if self.gcfg.use_odometry else None
         self.pending: Rounds | None = None  # rounds collected before the bootstrap
