@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import runpy
 import sys
 from pathlib import Path
@@ -41,8 +42,13 @@ def run(args: argparse.Namespace) -> int:
         if not script.is_file():
             raise FgslamError(f"{script}: not found; fgslam bench needs the source checkout's experiments/bench/")
         print(f"\n=== {name} ===", flush=True)
-        argv = sys.argv
+        argv, root = sys.argv, logging.getLogger()
+        level = root.level
         sys.argv = [str(script)] + (["--quick"] if args.quick else [])
+        if not getattr(args, "verbose", 0):
+            # the tables alone, as each script prints them when run by itself (its basicConfig cannot lower
+            # the level the fgslam command set); -v keeps the progress messages
+            root.setLevel(max(level, logging.WARNING))
         try:
             runpy.run_path(str(script), run_name="__main__")
         except SystemExit as exc:
@@ -50,4 +56,5 @@ def run(args: argparse.Namespace) -> int:
                 raise FgslamError(f"benchmark {name} exited with {exc.code}") from None
         finally:
             sys.argv = argv
+            root.setLevel(level)
     return 0
