@@ -60,7 +60,7 @@ FINAL_PATIENCE = 3
 MIRROR_CHECK_S = 10.0
 #: while tracking, the mirror check solves only candidates whose path-fixed refit is at most this many range
 #: variances worse (each solve is a batch solve of every round so far: 0.4-1 s at 25 s of 3D rounds); the
-#: finish tries every candidate (a right side was up to 2300 worse there, with another speaker metres off)
+#: finish tries every candidate (the refit favoured a speaker's wrong side by up to 2300 when it was metres off)
 TRACKING_PATH_GAIN = 250.0
 TIE_SIGMA_M = 1e-5  #: sigma of the equality between a speaker's (or latency's) variables of consecutive segments
 

@@ -15,8 +15,8 @@ smallest spread below ``FLAT_RATIO`` of its largest; a 2D loop never is):
    that speaker. The refit cannot decide: the solved path has adapted to the
    speaker where it is (on an exactly flat path, where both sides are equal,
    it favoured the current side by 200 range variances, and iSAM2's path at
-   the finish the wrong one by 130; with another speaker 2.6 m off it
-   favoured a wrong S2 by 2300); it only orders the candidates;
+   the finish the wrong one by 130; for a speaker itself 2.6 m off, on the
+   wrong side, it favoured that side by 2300); it only orders the candidates;
 2. the whole graph is solved again from the mirror side, and the speaker moves
    when that optimum is decisively lower; within that margin either way, and
    more than ``AMBIGUOUS_M`` apart, the speaker is *ambiguous*: its side of the
