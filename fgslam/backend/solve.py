@@ -103,27 +103,33 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     (with ``build_s``, the time spent building graphs).
     """
     K = len(problem.rounds)
+    final = frame  # the weak priors of a retry sit at the latest solution
+
+    def lm(g: gtsam.NonlinearFactorGraph, start: gtsam.Values, what: str = "batch solve",
+           converged_m: float = CONVERGED_M) -> tuple[gtsam.Values, dict]:
+        return levenberg_marquardt(g, start, gcfg.max_iterations, gcfg.relative_tol,
+                                   lambda: problem.weak_priors(final, K, 10.0), what, ordering, converged_m)
+
+    def again(g: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> tuple[gtsam.Values, State]:
+        result, more = lm(g, start)
+        info["iterations"] += more["iterations"]
+        info["error_final"] = more["error_final"]
+        return result, problem.state(result, K, frame)
+
     tb = time.perf_counter()
     graph = problem.round_factors(0, K)
     graph.push_back(problem.frame_factors("map", frame))
     t_build = time.perf_counter() - tb
-    result, info = levenberg_marquardt(graph, values, gcfg.max_iterations, gcfg.relative_tol,
-                                       lambda: problem.weak_priors(frame, K, 10.0), "batch solve", ordering,
-                                       CONVERGED_M)
+    result, info = lm(graph, values)
     final = problem.state(result, K, frame)
     # a speaker on the wrong side of a flat path: the graph solved again from its mirror side
-    result, moved, ambiguous = resolve_mirrors(problem, final, K, result, lambda v: levenberg_marquardt(
-        graph, v, gcfg.max_iterations, gcfg.relative_tol, lambda: problem.weak_priors(final, K, 10.0),
-        "batch solve (mirror side)", ordering, EXPLORE_CONVERGED_M)[0], graph.error)
+    result, moved, ambiguous = resolve_mirrors(
+        problem, final, K, result, lambda v: lm(graph, v, "batch solve (mirror side)", EXPLORE_CONVERGED_M)[0],
+        graph.error)
     warn_ambiguous(problem, ambiguous, info)
     info["mirror_moves"] = len(moved)
     if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
-        result, info2 = levenberg_marquardt(graph, result, gcfg.max_iterations, gcfg.relative_tol,
-                                            lambda: problem.weak_priors(final, K, 10.0), "batch solve", ordering,
-                                            CONVERGED_M)
-        info["iterations"] += info2["iterations"]
-        info["error_final"] = info2["error_final"]
-        final = problem.state(result, K, frame)
+        result, final = again(graph, result)
     for p in range(refit_passes(problem)):
         # without odometry first the motion within each round from the solved track (constant velocity); then
         # per-speaker noise from the residuals (first fit), the late-side kernel's weights; then solve again
@@ -134,12 +140,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         graph = problem.round_factors(0, K)
         graph.push_back(problem.frame_factors("map", frame))
         t_build += time.perf_counter() - tb
-        result, info2 = levenberg_marquardt(graph, result, gcfg.max_iterations, gcfg.relative_tol,
-                                            lambda: problem.weak_priors(final, K, 10.0), "batch solve", ordering,
-                                            CONVERGED_M)
-        info["iterations"] += info2["iterations"]
-        info["error_final"] = info2["error_final"]
-        final = problem.state(result, K, frame)
+        result, final = again(graph, result)
     info["build_s"] = t_build
     return graph, result, final, info
 
