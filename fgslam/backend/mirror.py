@@ -70,29 +70,34 @@ def plane(p_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def reflect(s_m: np.ndarray, p_m: np.ndarray) -> np.ndarray:
     """``s_m`` (d,) mirrored across the best-fitting hyperplane of the points ``p_m`` (n, d) (:func:`plane`)."""
-    centre, normal = plane(p_m)
+    return _reflect(s_m, *plane(p_m))
+
+
+def _reflect(s_m: np.ndarray, centre: np.ndarray, normal: np.ndarray) -> np.ndarray:
     return s_m - 2.0 * ((s_m - centre) @ normal) * normal
 
 
-def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[float, int, np.ndarray, float]]:
+def flat(path_m: np.ndarray) -> bool:
+    """Whether the points ``path_m`` (n, d) lie near a plane: smallest spread below ``FLAT_RATIO`` of the largest."""
+    spread = np.linalg.svd(path_m - path_m.mean(0), compute_uv=False)
+    log.debug("mirror check: the path's spread across its plane is %.3f of its largest", spread[-1] / spread[0])
+    return bool(spread[-1] <= FLAT_RATIO * spread[0])
+
+
+def mirror_candidates(problem: Problem, st: State, n: int, centre: np.ndarray, normal: np.ndarray
+                      ) -> list[tuple[float, int, np.ndarray, float]]:
     """Step 1: unknown speakers whose mirror side is worth a solve, path of rounds [0, n) fixed, best first.
 
-    None unless the path is flat (``FLAT_RATIO``). Each active speaker without
-    a known position is refitted (robust, path and per-round offsets of ``st``
-    fixed, its latency free where it is estimated) from where it is and from
-    its mirror image across the path's best-fitting plane. Returns (gain: how
-    much lower the mirror fit's truncated squared residuals are, in the
-    speaker's range variances; speaker; mirror fit position (d,) m; its latency
-    m) where the mirror fit is another point, highest gain first.
+    Each active speaker without a known position is refitted (robust, path and
+    per-round offsets of ``st`` fixed, its latency free where it is estimated)
+    from where it is and from its mirror image across the path's plane
+    (``centre``, ``normal``: :func:`plane`). Returns (gain: how much lower the
+    mirror fit's truncated squared residuals are, in the speaker's range
+    variances; speaker; mirror fit position (d,) m; its latency m) where the
+    mirror fit is another point, highest gain first.
     """
     r = problem.rounds
     m_all = problem.m_idx[r.round_idx[problem.m_idx] < n]
-    path = _path(problem, st, n)
-    spread = np.linalg.svd(path - path.mean(0), compute_uv=False)
-    log.debug("mirror check on %d rounds: the path's spread across its plane is %.3f of its largest", n,
-              spread[-1] / spread[0])
-    if spread[-1] > FLAT_RATIO * spread[0]:
-        return []
     out = []
     for j in np.nonzero(problem.active & ~problem.known)[0]:
         m = m_all[r.speaker[m_all] == j]
@@ -110,7 +115,7 @@ def mirror_candidates(problem: Problem, st: State, n: int) -> list[tuple[float, 
         h = TRUNCATE_SIGMA * sigma
         box = np.full(problem.d, np.inf)
         here = refine_ring(p, z, basis, st.speakers_m[j], h, -box, box)
-        there = refine_ring(p, z, basis, reflect(st.speakers_m[j], p), h, -box, box)
+        there = refine_ring(p, z, basis, _reflect(st.speakers_m[j], centre, normal), h, -box, box)
         gain = (here[2] - there[2]) / sigma ** 2
         log.debug("mirror check of '%s' on %d rounds: %s (mirror fit %s), path-fixed gain %.1f",
                   problem.ds.speakers[j].id, n, np.round(here[0], 3), np.round(there[0], 3), gain)
@@ -158,8 +163,12 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
     moved, ambiguous : list of int
         The speakers now on their mirror side; those whose side the arrivals do not decide.
     """
-    candidates = [(j, pos_m, latency_m) for gain, j, pos_m, latency_m in mirror_candidates(problem, st, n)
-                  if gain >= min_path_gain]
+    path = _path(problem, st, n)
+    if not flat(path):
+        return values, [], []
+    centre, normal = plane(path)
+    candidates = [(j, pos_m, latency_m) for gain, j, pos_m, latency_m
+                  in mirror_candidates(problem, st, n, centre, normal) if gain >= min_path_gain]
     if not candidates:
         return values, [], []
     try:
@@ -170,7 +179,6 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
     best_err = error(best)
     ambiguous = []
     side = {"above": 1.0, "below": -1.0}.get(problem.cfg.speaker_side) if problem.d == 3 else None
-    centre, normal = plane(_path(problem, st, n)) if side is not None else (None, None)
     if side is not None and abs(normal[2]) < VERTICAL_NORMAL:
         log.warning("[graph] speaker_side = %r ignored: the path's plane is not horizontal (normal %s)",
                     problem.cfg.speaker_side, np.round(normal, 2))
