@@ -94,6 +94,10 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
         raise ConfigError(f"backend '{backend}' unknown, expected one of {', '.join(BACKENDS)}")
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     sections = load_run_config(config)
+    if backend == "isam2" and ds.emission is not None and (ds.arrivals is not None or ds.audio is not None):
+        from fgslam.backend.isam2 import check_lag
+
+        check_lag(sections["isam2"], ds.emission.period_s)  # before the frontend, not after it
     out_dir = Path(out_dir)
     with output_dir(out_dir):  # a failed run leaves no folder of its own behind
         runtime: dict[str, float] = {}

@@ -82,7 +82,7 @@ def test_bundled_datasets_validate(name):
 
 
 def test_failed_run_leaves_no_output_folder(tmp_path, capsys):
-    # the configuration is refused only once the backend sees the dataset's period (after the frontend)
+    # refused before the frontend runs: the dataset's period is known from dataset.toml
     out = tmp_path / "new" / "run"
     assert main(["-q", "run", str(DATA / "room2d"), "--backend", "isam2", "--out", str(out),
                  "--set", "isam2.lag_s=0.1"]) == 2
