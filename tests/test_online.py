@@ -3,7 +3,9 @@
 Tolerances (physical units):
 
 * online vs batch on the same (streamed) arrivals: every pose and every
-  speaker within ``ONLINE_VS_BATCH_M`` = 1 cm (the issue's target), and iSAM2's
+  speaker within ``ONLINE_VS_BATCH_M`` = 1 cm (the issue's target); the final polish
+  ends in the batch solve's own optimum, poses within ``POLISH_VS_BATCH_M`` = 0.5 mm
+  (both pass through the Huber optimum: 1.3 mm apart without it on this sample); iSAM2's
   own last estimate (before the final batch polish) within ``ISAM2_ALONE_M`` = 1 cm
   too (``LAG_ALONE_M`` = 5 cm for a 10 s fixed lag, whose old poses are frozen while
   the map still moves by ~3 cm on this short sample);
@@ -43,6 +45,7 @@ from fgslam.tools.results import read_tum
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 ONLINE_VS_BATCH_M = 0.01
+POLISH_VS_BATCH_M = 0.5e-3
 ISAM2_ALONE_M = 0.01
 LAG_ALONE_M = 0.05
 RECOVERED_M = 0.02
@@ -84,7 +87,8 @@ def test_online_equals_batch_on_the_same_arrivals(room, full_run):
     batch = solve_batch(replace(room, arrivals=_arrivals(out, room)), load_run_config(None))
     t_s, xyz = read_tum(out / "trajectory.tum")
     assert np.allclose(t_s, batch.t_s, atol=1e-6)
-    assert np.linalg.norm(xyz[:, :2] - batch.position_m, axis=1).max() < ONLINE_VS_BATCH_M
+    assert np.linalg.norm(xyz[:, :2] - batch.position_m, axis=1).max() < POLISH_VS_BATCH_M
+    assert batch.info["huber_detour"]  # the sample's echoes
     spk = read_table(out / "speakers.csv", "speakers.csv", {"speaker": "str", "x_m": "float", "y_m": "float"},
                      ["speaker", "x_m", "y_m"])
     for sid, x, y in zip(spk.columns["speaker"], spk.columns["x_m"], spk.columns["y_m"]):

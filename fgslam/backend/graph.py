@@ -519,6 +519,17 @@ class Problem:
         return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
             np.array([1e-3, 1e-3, sy, st, st, st])))
 
+    def batch_graph(self, frame: State, n: int, huber: bool = False) -> gtsam.NonlinearFactorGraph:
+        """Every factor of rounds [0, n) and the map frame's priors at ``frame``: the batch problem.
+
+        ``huber``: the Huber kernel on every arrival, whatever the configuration
+        (convex in the residuals: the batch solvers' first stage, see
+        :func:`fgslam.backend.solve.batch_refine`).
+        """
+        g = self.round_factors(0, n, initial=huber)
+        g.push_back(self.frame_factors("map", frame))
+        return g
+
     def frame_factors(self, frame: Literal["map", "odometry"], st: State) -> gtsam.NonlinearFactorGraph:
         """Priors fixing the frame, the known speakers and the latency gauge.
 

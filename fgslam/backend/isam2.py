@@ -248,8 +248,7 @@ class Isam2Tracker:
             The window stays indeterminate even with weak priors.
         """
         problem = self.problem
-        graph = problem.round_factors(0, n)
-        graph.push_back(problem.frame_factors("map", st))
+        graph = problem.batch_graph(st, n)
         values = problem.values(st, 0, n, True)
         # the window again with the configured kernel (the initial windows use Huber)
         values, _ = levenberg_marquardt(graph, values, self.gcfg.max_iterations, self.gcfg.relative_tol,
@@ -589,13 +588,23 @@ class Isam2Tracker:
         return idx, out
 
     def _resolve_all(self, cur: gtsam.Values, n: int) -> None:
-        """A batch solve of every factor so far from ``cur``, and a new solver at its optimum."""
+        """A batch solve of every factor so far from ``cur``, and a new solver at its optimum.
+
+        Fixed lag (the only caller): through the Huber optimum, as the batch solver
+        goes (:func:`~fgslam.backend.solve.batch_refine`), so that both end in the
+        same optimum of the Cauchy kernel (2d-5spk-noodo: 2.8 cm from batch, 5.7 without).
+        """
+        if self.gcfg.robust == "cauchy" and not self.segment_rounds:
+            cur = self._solve_all(cur, n, "iSAM2 re-solve (Huber)", graph=self.problem.batch_graph(self.frame, n, True))
         self._restart(self._solve_all(cur, n, "iSAM2 re-solve"), n)
 
-    def _solve_all(self, cur: gtsam.Values, n: int, what: str, converged_m: float = CONVERGED_M) -> gtsam.Values:
-        """The optimum of every factor so far (rounds [0, n)), by LM from ``cur`` (``what``: for its messages)."""
+    def _solve_all(self, cur: gtsam.Values, n: int, what: str, converged_m: float = CONVERGED_M,
+                   graph: gtsam.NonlinearFactorGraph | None = None) -> gtsam.Values:
+        """The optimum of every factor so far (rounds [0, n)), by LM from ``cur`` (``what``: for its messages);
+        of ``graph`` instead when given."""
         problem = self.problem
-        return levenberg_marquardt(self.graph_all, cur, self.gcfg.max_iterations, self.gcfg.relative_tol,
+        return levenberg_marquardt(self.graph_all if graph is None else graph, cur, self.gcfg.max_iterations,
+                                   self.gcfg.relative_tol,
                                    lambda: problem.weak_priors(problem.state(cur, n, self.st), n, 10.0), what,
                                    converged_m=converged_m)[0]
 

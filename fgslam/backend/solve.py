@@ -81,6 +81,19 @@ def solve_batch(ds: Dataset, config: dict[str, Any]) -> Estimate:
     return estimate_from_state(problem, final, marg, info)
 
 
+#: the batch solve detours through the Huber optimum when more than this share of the arrivals lies beyond
+#: OUTLIER_SIGMAS of their range sigma after the first solve (echoes; Gaussian timing noise leaves ~1e-6)
+HUBER_DETOUR_SHARE = 1e-3
+OUTLIER_SIGMAS = 5.0
+
+
+def outlier_share(problem: Problem, st: State) -> float:
+    """Share of the used arrivals whose residual at ``st`` exceeds ``OUTLIER_SIGMAS`` of its range sigma."""
+    m = problem.m_idx
+    sigma = problem.speaker_sigma_m[problem.rounds.speaker[m]] * problem.arrival_scale[m]
+    return float(np.mean(np.abs(problem.residuals(st)) > OUTLIER_SIGMAS * sigma)) if len(m) else 0.0
+
+
 def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: GraphConfig,
                  ordering: gtsam.Ordering | None = None
                  ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, State, dict]:
@@ -117,8 +130,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         return result, problem.state(result, K, frame)
 
     tb = time.perf_counter()
-    graph = problem.round_factors(0, K)
-    graph.push_back(problem.frame_factors("map", frame))
+    graph = problem.batch_graph(frame, K)
     t_build = time.perf_counter() - tb
     result, info = lm(graph, values)
     final = problem.state(result, K, frame)
@@ -130,6 +142,21 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     info["mirror_moves"] = len(moved)
     if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
         result, final = again(graph, result)
+    share = outlier_share(problem, final)
+    if gcfg.robust == "cauchy" and share > HUBER_DETOUR_SHARE:
+        # through the Huber optimum, then back to Cauchy: with echoes in the far tails the redescending kernel
+        # has a local minimum wherever an echo's weight can go either way, and which one LM ends in depends on
+        # where it started (the initial track here, iSAM2's estimate in the online polish: 1.07 cm apart at
+        # one round of the 10-minute replay); Huber's optimum does not (docs/online.md). Not first: from the
+        # initial track, Huber's pull of far-off speakers on the whole path left four speakers of a 3D seed
+        # metres off
+        log.info("%.2f %% of the arrivals beyond %g sigma: on through the Huber optimum", 100 * share, OUTLIER_SIGMAS)
+        tb = time.perf_counter()
+        huber = problem.batch_graph(frame, K, huber=True)
+        t_build += time.perf_counter() - tb
+        result, _ = again(huber, result)
+        result, final = again(graph, result)
+    info["huber_detour"] = bool(gcfg.robust == "cauchy" and share > HUBER_DETOUR_SHARE)
     for p in range(refit_passes(problem)):
         # without odometry first the motion within each round from the solved track (constant velocity); then
         # per-speaker noise from the residuals (first fit), the late-side kernel's weights; then solve again
@@ -137,8 +164,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
             break
         problem.velocity_offsets(final, 0, K)
         tb = time.perf_counter()
-        graph = problem.round_factors(0, K)
-        graph.push_back(problem.frame_factors("map", frame))
+        graph = problem.batch_graph(frame, K)
         t_build += time.perf_counter() - tb
         result, final = again(graph, result)
     info["build_s"] = t_build
