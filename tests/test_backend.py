@@ -146,6 +146,10 @@ def test_echo_outliers_and_dropouts():
         spk, traj = _errors(ds, est)
         assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M
         assert est.info["outlier_fraction"] > 0.03
+    # the batch detours through the Huber optimum on echoes only, not on Gaussian timing noise
+    assert solve_batch(ds, {}).info["huber_detour"]
+    clean, _ = make_dataset(SyntheticConfig(seed=6, start_prior_sigma_m=0.005, duration_s=20.0))
+    assert not solve_batch(clean, {}).info["huber_detour"]
 
 
 def test_without_odometry_from_known_speakers():

@@ -41,6 +41,10 @@ log = logging.getLogger(__name__)
 
 TIGHT_SIGMA = 1e-4  #: sigma of priors that fix a gauge or an exactly known value (m or rad)
 LINK_SIGMA_M = 1e-5  #: sigma of the exact link C = B + D, m
+#: the batch solves detour through the Huber optimum when more than this share of the arrivals lies beyond
+#: OUTLIER_SIGMAS of their range sigma after the first solve (echoes; Gaussian timing noise leaves ~1e-6)
+HUBER_DETOUR_SHARE = 1e-3
+OUTLIER_SIGMAS = 5.0
 #: reweighting passes for the late-side kernel (``late_robust_k``) after the first noise refit; each pass
 #: solves again (batch: LM; iSAM2: at the end, the window's arrival factors replaced)
 LATE_PASSES = 1
@@ -276,6 +280,14 @@ class Problem:
         rot = rotation(st.yaw_rad[i], self.d)
         p = st.position_m[i] + np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
         return np.linalg.norm(p - st.speakers_m[j], axis=1) + st.bias_m[i] + st.latency_m[j] - r.range_m[m]
+
+    def outlier_share(self, st: State) -> float:
+        """Share of the used arrivals whose residual at ``st`` exceeds ``OUTLIER_SIGMAS`` of their range sigma."""
+        m = self.m_idx
+        if not len(m):
+            return 0.0
+        sigma = self.speaker_sigma_m[self.rounds.speaker[m]] * self.arrival_scale[m]
+        return float(np.mean(np.abs(self.residuals(st)) > OUTLIER_SIGMAS * sigma))
 
     def refit_noise(self, st: State, n: int | None = None) -> bool:
         """Per-speaker range sigmas from the residuals at ``st`` (first ``n`` rounds); True when they changed.

@@ -36,7 +36,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, D, L, S, X
 
-from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
+from fgslam.backend.graph import HUBER_DETOUR_SHARE, LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
 from fgslam.backend.measurements import Columns
 from fgslam.backend.mirror import EXPLORE_CONVERGED_M, resolve_mirrors, warn_ambiguous
@@ -594,7 +594,8 @@ class Isam2Tracker:
         goes (:func:`~fgslam.backend.solve.batch_refine`), so that both end in the
         same optimum of the Cauchy kernel (2d-5spk-noodo: 2.8 cm from batch, 5.7 without).
         """
-        if self.gcfg.robust == "cauchy" and not self.segment_rounds:
+        if (self.gcfg.robust == "cauchy" and not self.segment_rounds
+                and self.problem.outlier_share(self.problem.state(cur, n, self.st)) > HUBER_DETOUR_SHARE):
             cur = self._solve_all(cur, n, "iSAM2 re-solve (Huber)", graph=self.problem.batch_graph(self.frame, n, True))
         self._restart(self._solve_all(cur, n, "iSAM2 re-solve"), n)
 

@@ -17,7 +17,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from tqdm import tqdm
 
-from fgslam.backend.graph import GraphConfig, Problem, State, position_sigma_m
+from fgslam.backend.graph import HUBER_DETOUR_SHARE, OUTLIER_SIGMAS, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import (CONVERGED_M, Isam2Config, Isam2Tracker, bootstrap_window, refit_model,
                                   refit_passes)
@@ -81,19 +81,6 @@ def solve_batch(ds: Dataset, config: dict[str, Any]) -> Estimate:
     return estimate_from_state(problem, final, marg, info)
 
 
-#: the batch solve detours through the Huber optimum when more than this share of the arrivals lies beyond
-#: OUTLIER_SIGMAS of their range sigma after the first solve (echoes; Gaussian timing noise leaves ~1e-6)
-HUBER_DETOUR_SHARE = 1e-3
-OUTLIER_SIGMAS = 5.0
-
-
-def outlier_share(problem: Problem, st: State) -> float:
-    """Share of the used arrivals whose residual at ``st`` exceeds ``OUTLIER_SIGMAS`` of its range sigma."""
-    m = problem.m_idx
-    sigma = problem.speaker_sigma_m[problem.rounds.speaker[m]] * problem.arrival_scale[m]
-    return float(np.mean(np.abs(problem.residuals(st)) > OUTLIER_SIGMAS * sigma)) if len(m) else 0.0
-
-
 def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: GraphConfig,
                  ordering: gtsam.Ordering | None = None
                  ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, State, dict]:
@@ -142,7 +129,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     info["mirror_moves"] = len(moved)
     if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
         result, final = again(graph, result)
-    share = outlier_share(problem, final)
+    share = problem.outlier_share(final)
     if gcfg.robust == "cauchy" and share > HUBER_DETOUR_SHARE:
         # through the Huber optimum, then back to Cauchy: with echoes in the far tails the redescending kernel
         # has a local minimum wherever an echo's weight can go either way, and which one LM ends in depends on
