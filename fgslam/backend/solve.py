@@ -91,7 +91,10 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     moved across (:func:`~fgslam.backend.mirror.resolve_mirrors`: LM from the
     mirror side, then LM to convergence; ``info["mirror_moves"]``); speakers
     whose side the arrivals do not decide are named in
-    ``info["mirror_ambiguous"]`` (and a warning). Then
+    ``info["mirror_ambiguous"]`` (and a warning). With echoes in the far tails
+    (:meth:`Problem.outlier_share` above ``HUBER_DETOUR_SHARE``) LM then runs with
+    the Huber kernel and with the configured one again (``info["huber_detour"]``), so
+    that solves from different starts end in the same optimum. Then
     (:func:`~fgslam.backend.isam2.refit_model`), without
     odometry the motion within each round is first taken from the solved track
     (constant velocity) and LM runs again; then each speaker's range sigma is
