@@ -146,10 +146,15 @@ def test_echo_outliers_and_dropouts():
         spk, traj = _errors(ds, est)
         assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M
         assert est.info["outlier_fraction"] > 0.03
-    # the batch detours through the Huber optimum on echoes only, not on Gaussian timing noise
-    assert solve_batch(ds, {}).info["huber_detour"]
-    clean, _ = make_dataset(SyntheticConfig(seed=6, start_prior_sigma_m=0.005, duration_s=20.0))
-    assert not solve_batch(clean, {}).info["huber_detour"]
+        if solver is solve_batch:  # echoes: the batch passes through the Huber optimum
+            assert est.info["huber_detour"]
+
+
+@pytest.mark.parametrize("sigma_s", [10e-6, 30e-6])
+def test_no_huber_detour_on_gaussian_timing_noise(sigma_s):
+    """Gaussian noise up to 3x ``range_sigma_m`` (30 us = 10 mm) has no arrival 5 robust sigmas out."""
+    ds, _ = make_dataset(SyntheticConfig(seed=6, start_prior_sigma_m=0.005, duration_s=20.0, arrival_sigma_s=sigma_s))
+    assert not solve_batch(ds, {}).info["huber_detour"]
 
 
 def test_without_odometry_from_known_speakers():

@@ -4,7 +4,7 @@ Tolerances (physical units):
 
 * online vs batch on the same (streamed) arrivals: every pose and every
   speaker within ``ONLINE_VS_BATCH_M`` = 1 cm (the issue's target); the final polish
-  ends in the batch solve's own optimum, poses within ``POLISH_VS_BATCH_M`` = 0.5 mm
+  ends in the batch solve's own optimum, poses and speakers within ``POLISH_VS_BATCH_M`` = 0.5 mm
   (both pass through the Huber optimum: 1.3 mm apart without it on this sample); iSAM2's
   own last estimate (before the final batch polish) within ``ISAM2_ALONE_M`` = 1 cm
   too (``LAG_ALONE_M`` = 5 cm for a 10 s fixed lag, whose old poses are frozen while
@@ -92,7 +92,7 @@ def test_online_equals_batch_on_the_same_arrivals(room, full_run):
     spk = read_table(out / "speakers.csv", "speakers.csv", {"speaker": "str", "x_m": "float", "y_m": "float"},
                      ["speaker", "x_m", "y_m"])
     for sid, x, y in zip(spk.columns["speaker"], spk.columns["x_m"], spk.columns["y_m"]):
-        assert np.hypot(x - batch.speakers[sid][0], y - batch.speakers[sid][1]) < ONLINE_VS_BATCH_M, sid
+        assert np.hypot(x - batch.speakers[sid][0], y - batch.speakers[sid][1]) < POLISH_VS_BATCH_M, sid
     # the results a 'fgslam run' writes
     assert {"trajectory.tum", "speakers.csv", "metrics.json", "config.toml", "arrivals.csv"} <= \
         {p.name for p in out.iterdir()}

@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 TIGHT_SIGMA = 1e-4  #: sigma of priors that fix a gauge or an exactly known value (m or rad)
 LINK_SIGMA_M = 1e-5  #: sigma of the exact link C = B + D, m
 #: the batch solves detour through the Huber optimum when more than this share of the arrivals lies beyond
-#: OUTLIER_SIGMAS of their range sigma after the first solve (echoes; Gaussian timing noise leaves ~1e-6)
+#: OUTLIER_SIGMAS of their speaker's robust sigma after the first solve (echoes; Gaussian noise leaves ~1e-6)
 HUBER_DETOUR_SHARE = 1e-3
 OUTLIER_SIGMAS = 5.0
 #: reweighting passes for the late-side kernel (``late_robust_k``) after the first noise refit; each pass
@@ -237,14 +237,18 @@ class Problem:
                 scale[sel] = 10.0 ** ((np.median(r.snr_db[sel]) - r.snr_db[sel]) / 20.0)
         return np.clip(scale, 0.5, 4.0)
 
-    def range_noise(self, m: int, j: int):
-        """Robust noise model of arrival ``m`` (speaker ``j``): the speaker's sigma times the SNR factor."""
+    def range_noise(self, m: int, j: int, huber: bool = False):
+        """Robust noise model of arrival ``m`` (speaker ``j``): the speaker's sigma times the SNR factor.
+
+        ``huber``: with the Huber kernel (``robust_k``) instead of the configured one.
+        """
         late = self.late_scale[m] if m < len(self.late_scale) else 1.0  # rounds added later: none yet
         q = round(float(self.arrival_scale[m] * late), 2)  # 1 % steps: few distinct models to build
-        key = (j, q)
+        key = (j, q, huber)
         noise = self._noise_cache.get(key)
         if noise is None:
-            noise = _robust(self.cfg, gtsam.noiseModel.Isotropic.Sigma(1, float(self.speaker_sigma_m[j]) * q))
+            cfg = GraphConfig(robust="huber", robust_k=self.cfg.robust_k) if huber else self.cfg
+            noise = _robust(cfg, gtsam.noiseModel.Isotropic.Sigma(1, float(self.speaker_sigma_m[j]) * q))
             self._noise_cache[key] = noise
         return noise
 
@@ -281,33 +285,57 @@ class Problem:
         p = st.position_m[i] + np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
         return np.linalg.norm(p - st.speakers_m[j], axis=1) + st.bias_m[i] + st.latency_m[j] - r.range_m[m]
 
-    def outlier_share(self, st: State) -> float:
-        """Share of the used arrivals whose residual at ``st`` exceeds ``OUTLIER_SIGMAS`` of their range sigma."""
-        m = self.m_idx
+    def _used(self, n: int | None) -> np.ndarray:
+        """Indices of the used arrivals (of the first ``n`` rounds)."""
+        return self.m_idx if n is None else self.m_idx[self.rounds.round_idx[self.m_idx] < n]
+
+    def outlier_share(self, st: State, n: int | None = None, k: float = OUTLIER_SIGMAS,
+                      speaker_sigma_m: np.ndarray | None = None) -> float:
+        """Share of the used arrivals (first ``n`` rounds) whose residual at ``st`` exceeds ``k`` times their
+        range sigma: the speaker's (``speaker_sigma_m`` (J,) m, default the model's) times the SNR factor."""
+        m = self._used(n)
         if not len(m):
             return 0.0
-        sigma = self.speaker_sigma_m[self.rounds.speaker[m]] * self.arrival_scale[m]
-        return float(np.mean(np.abs(self.residuals(st)) > OUTLIER_SIGMAS * sigma))
+        spk = self.speaker_sigma_m if speaker_sigma_m is None else speaker_sigma_m
+        sigma = spk[self.rounds.speaker[m]] * self.arrival_scale[m]
+        return float(np.mean(np.abs(self.residuals(st, n)) > k * sigma))
 
-    def refit_noise(self, st: State, n: int | None = None) -> bool:
-        """Per-speaker range sigmas from the residuals at ``st`` (first ``n`` rounds); True when they changed.
+    def robust_sigmas(self, st: State, n: int | None = None) -> np.ndarray:
+        """Each speaker's robust scale of its residuals at ``st`` (first ``n`` rounds), (J,) m.
 
-        The frontend's timing noise differs between speakers (distance, band,
-        reverberation) by an order of magnitude. Each speaker's sigma becomes
-        the robust scale (1.4826 x median absolute residual) of its arrivals,
-        between ``range_sigma_m`` and ``max_range_sigma_m``; the robust kernel
-        (``robust_k`` sigmas) widens with it. Off with ``noise_from_residuals = false``.
+        1.4826 x the median absolute residual (in units of the arrival's SNR
+        factor), between ``range_sigma_m`` and ``max_range_sigma_m``; the model's
+        sigma for a speaker with fewer than ``min_speaker_arrivals`` arrivals.
+        Echoes barely move it, so residuals many of these sigmas out are outliers
+        whatever the timing noise.
         """
-        if not self.cfg.noise_from_residuals:
-            return False
-        m = self.m_idx if n is None else self.m_idx[self.rounds.round_idx[self.m_idx] < n]
-        res = np.abs(self.residuals(st, n)) / self.arrival_scale[m]  # in units of the speaker's sigma
+        m = self._used(n)
+        res = np.abs(self.residuals(st, n)) / self.arrival_scale[m]
         spk = self.rounds.speaker[m]
         sigma = self.speaker_sigma_m.copy()
         for j in np.nonzero(self.active)[0]:
             if np.sum(spk == j) >= self.cfg.min_speaker_arrivals:
                 sigma[j] = np.clip(1.4826 * np.median(res[spk == j]), self.cfg.range_sigma_m,
                                    self.cfg.max_range_sigma_m)
+        return sigma
+
+    def huber_detour(self, st: State, n: int | None = None) -> bool:
+        """Whether a batch solve at ``st`` should pass through the Huber optimum (``robust = "cauchy"`` and more
+        than ``HUBER_DETOUR_SHARE`` of the arrivals beyond ``OUTLIER_SIGMAS`` robust sigmas: echoes)."""
+        return (self.cfg.robust == "cauchy"
+                and self.outlier_share(st, n, speaker_sigma_m=self.robust_sigmas(st, n)) > HUBER_DETOUR_SHARE)
+
+    def refit_noise(self, st: State, n: int | None = None) -> bool:
+        """Per-speaker range sigmas from the residuals at ``st`` (first ``n`` rounds); True when they changed.
+
+        The frontend's timing noise differs between speakers (distance, band,
+        reverberation) by an order of magnitude. Each speaker's sigma becomes
+        its robust scale (:meth:`robust_sigmas`); the robust kernel
+        (``robust_k`` sigmas) widens with it. Off with ``noise_from_residuals = false``.
+        """
+        if not self.cfg.noise_from_residuals:
+            return False
+        sigma = self.robust_sigmas(st, n)
         changed = not np.allclose(sigma, self.speaker_sigma_m, rtol=0.05)
         self.speaker_sigma_m = sigma
         self._noise_cache = {}
@@ -333,7 +361,7 @@ class Problem:
         kl = self.cfg.late_robust_k
         if kl <= 0 or self.cfg.robust == "none":
             return False
-        m = self.m_idx if n is None else self.m_idx[self.rounds.round_idx[self.m_idx] < n]
+        m = self._used(n)
         sigma = self.speaker_sigma_m[self.rounds.speaker[m]] * self.arrival_scale[m]
         res = self.residuals(st, n)
         u = np.abs(res) / sigma
@@ -435,10 +463,12 @@ class Problem:
             args += [k, np.array([[a]])]
         return gtsam.LinearContainerFactor(gtsam.JacobianFactor(*args, np.zeros(1), noise), self._zero)
 
-    def round_factors(self, i0: int, i1: int, initial: bool = False) -> gtsam.NonlinearFactorGraph:
+    def round_factors(self, i0: int, i1: int, initial: bool = False,
+                      huber: bool = False) -> gtsam.NonlinearFactorGraph:
         """Arrival, latency-link, clock and motion factors of rounds [i0, i1) (links to i0-1, i0-2).
 
-        ``initial``: Huber kernel on the arrivals whatever the configuration (initial windows).
+        ``initial``: Huber kernel and ``range_sigma_m`` on every arrival whatever the configuration (initial
+        windows). ``huber``: the Huber kernel with the fitted noise model (:meth:`range_noise`).
         """
         g = gtsam.NonlinearFactorGraph()
         noise = self._range_noise_init
@@ -454,7 +484,7 @@ class Problem:
                 bts = (gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(*off)) if d3
                        else gtsam.Pose2(float(off[0]), float(off[1]), 0.0))
                 g.add(self._range_cls(X(i), L(j), self.bias_key(i, j), float(r.range_m[m]),
-                                      noise if initial else self.range_noise(m, j), bts))
+                                      noise if initial else self.range_noise(m, j, huber), bts))
                 if self.latency_free[j]:
                     g.add(self._linear([C(i * self.J + j), B(i), D(j)], [1.0, -1.0, -1.0], self._link_noise))
             # emitter clock: offset + drift with a small random walk of the drift
@@ -531,14 +561,15 @@ class Problem:
         return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(
             np.array([1e-3, 1e-3, sy, st, st, st])))
 
-    def batch_graph(self, frame: State, n: int, huber: bool = False) -> gtsam.NonlinearFactorGraph:
+    def batch_graph(self, frame: State, n: int, initial: bool = False,
+                    huber: bool = False) -> gtsam.NonlinearFactorGraph:
         """Every factor of rounds [0, n) and the map frame's priors at ``frame``: the batch problem.
 
-        ``huber``: the Huber kernel on every arrival, whatever the configuration
-        (convex in the residuals: the batch solvers' first stage, see
+        ``initial``, ``huber``: the arrivals' kernel as in :meth:`round_factors` (the initial windows'; the
+        batch solve's detour through the Huber optimum after its first solve,
         :func:`fgslam.backend.solve.batch_refine`).
         """
-        g = self.round_factors(0, n, initial=huber)
+        g = self.round_factors(0, n, initial=initial, huber=huber)
         g.push_back(self.frame_factors("map", frame))
         return g
 

@@ -446,14 +446,14 @@ def initialize_window(problem: Problem, icfg: InitConfig) -> tuple[State, int]:
         if s.position is not None:
             st.speakers_m[j] = s.position
     # 5. the window as a graph in the map frame
-    graph = problem.batch_graph(st, n, huber=True)
+    graph = problem.batch_graph(st, n, initial=True)
     res, _ = levenberg_marquardt(graph, problem.values(st, 0, n, True), cfg.max_iterations, cfg.relative_tol,
                                  lambda: problem.weak_priors(st, n, 10.0), "initial window (map frame)")
     st = _merge(problem.state(res, n, st), st, n)
     if not problem.has_odometry:
         # 6. without odometry: the motion within each round from the solved track, and solve again
         problem.velocity_offsets(st, 0, n)
-        graph = problem.batch_graph(st, n, huber=True)
+        graph = problem.batch_graph(st, n, initial=True)
         res, _ = levenberg_marquardt(graph, problem.values(st, 0, n, True), cfg.max_iterations, cfg.relative_tol,
                                      lambda: problem.weak_priors(st, n, 10.0), "initial window (map frame)")
         st = _merge(problem.state(res, n, st), st, n)

@@ -36,7 +36,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, D, L, S, X
 
-from fgslam.backend.graph import HUBER_DETOUR_SHARE, LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
+from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
 from fgslam.backend.measurements import Columns
 from fgslam.backend.mirror import EXPLORE_CONVERGED_M, resolve_mirrors, warn_ambiguous
@@ -214,6 +214,7 @@ class Isam2Tracker:
         self.predict_ms: list[float] = []
         self.rebootstraps = 0
         self.final_resolves = 0  # fixed lag: batch re-solves at finish (:meth:`_relinearize_stale`)
+        self.final_huber_passes = 0  # fixed lag: batch re-solves through the Huber optimum (:meth:`_huber_detour`)
         #: model refits at finish that changed the model (:meth:`refit_noise`; without odometry the first,
         #: the within-round motion from the track, always counts)
         self.refit_passes = 0
@@ -437,6 +438,7 @@ class Isam2Tracker:
         # solution, and the 3D hall's estimate was 21 cm from it after the last update (full iSAM2)
         self._relinearize_stale(n)
         self._converge()
+        self._huber_detour(n)
         self.refit_passes += self.refit_noise()
         self._relinearize_stale(n)
         result = self._converge()
@@ -448,6 +450,23 @@ class Isam2Tracker:
             self.isam.update(self.graph_all, result)
             result = self.isam.calculateBestEstimate()
         return result
+
+    def _huber_detour(self, n: int) -> None:
+        """Fixed lag, with echoes: every factor so far solved in batch through the Huber optimum, then with the
+        configured kernel, and the smoother restarted there, as the batch solver does after its first solve
+        (:func:`~fgslam.backend.solve.batch_refine`); ``info["final_huber_passes"]`` counts it.
+
+        Full iSAM2 keeps its own estimate: the Huber graph is built anew from the
+        problem, without the speaker segments' keys and ties that ``graph_all`` has.
+        """
+        if self.segment_rounds:
+            return
+        cur = self.current(self.st, n)
+        if not self.problem.huber_detour(self.problem.state(cur, n, self.st), n):
+            return
+        self.final_huber_passes += 1
+        cur = self._solve_all(cur, n, "iSAM2 finish (Huber)", graph=self.problem.batch_graph(self.frame, n, huber=True))
+        self._resolve_all(cur, n)
 
     def _converge(self) -> gtsam.Values:
         """iSAM2's own iterations until no coordinate moves by more than ``CONVERGED_M``; the estimate.
@@ -588,15 +607,7 @@ class Isam2Tracker:
         return idx, out
 
     def _resolve_all(self, cur: gtsam.Values, n: int) -> None:
-        """A batch solve of every factor so far from ``cur``, and a new solver at its optimum.
-
-        Fixed lag (the only caller): through the Huber optimum, as the batch solver
-        goes (:func:`~fgslam.backend.solve.batch_refine`), so that both end in the
-        same optimum of the Cauchy kernel (2d-5spk-noodo: 2.8 cm from batch, 5.7 without).
-        """
-        if (self.gcfg.robust == "cauchy" and not self.segment_rounds
-                and self.problem.outlier_share(self.problem.state(cur, n, self.st)) > HUBER_DETOUR_SHARE):
-            cur = self._solve_all(cur, n, "iSAM2 re-solve (Huber)", graph=self.problem.batch_graph(self.frame, n, True))
+        """A batch solve of every factor so far from ``cur``, and a new solver at its optimum."""
         self._restart(self._solve_all(cur, n, "iSAM2 re-solve"), n)
 
     def _solve_all(self, cur: gtsam.Values, n: int, what: str, converged_m: float = CONVERGED_M,
@@ -847,6 +858,7 @@ class Isam2Tracker:
                 "speaker_segments": self.segment + 1,
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
                 "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
+                "final_huber_passes": self.final_huber_passes,
                 "final_iterations": self.final_iterations_run,
                 "mirror_moves": self.mirror_moves, "mirror_resolves": self.mirror_resolves, **self.mirror_info,
                 **update_stats(self.update_ms),

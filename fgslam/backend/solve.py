@@ -17,7 +17,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from tqdm import tqdm
 
-from fgslam.backend.graph import HUBER_DETOUR_SHARE, OUTLIER_SIGMAS, GraphConfig, Problem, State, position_sigma_m
+from fgslam.backend.graph import OUTLIER_SIGMAS, GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import (CONVERGED_M, Isam2Config, Isam2Tracker, bootstrap_window, refit_model,
                                   refit_passes)
@@ -91,10 +91,10 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     moved across (:func:`~fgslam.backend.mirror.resolve_mirrors`: LM from the
     mirror side, then LM to convergence; ``info["mirror_moves"]``); speakers
     whose side the arrivals do not decide are named in
-    ``info["mirror_ambiguous"]`` (and a warning). With echoes in the far tails
-    (:meth:`Problem.outlier_share` above ``HUBER_DETOUR_SHARE``) LM then runs with
-    the Huber kernel and with the configured one again (``info["huber_detour"]``), so
-    that solves from different starts end in the same optimum. Then
+    ``info["mirror_ambiguous"]`` (and a warning). With the Cauchy kernel and echoes
+    in the far tails (:meth:`Problem.huber_detour`) LM then runs with the Huber
+    kernel and with Cauchy again (``info["huber_detour"]``), so that solves from
+    different starts end in the same optimum. Then
     (:func:`~fgslam.backend.isam2.refit_model`), without
     odometry the motion within each round is first taken from the solved track
     (constant velocity) and LM runs again; then each speaker's range sigma is
@@ -132,21 +132,21 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     info["mirror_moves"] = len(moved)
     if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
         result, final = again(graph, result)
-    share = problem.outlier_share(final)
-    if gcfg.robust == "cauchy" and share > HUBER_DETOUR_SHARE:
+    detour = problem.huber_detour(final)
+    if detour:
         # through the Huber optimum, then back to Cauchy: with echoes in the far tails the redescending kernel
         # has a local minimum wherever an echo's weight can go either way, and which one LM ends in depends on
-        # where it started (the initial track here, iSAM2's estimate in the online polish: 1.07 cm apart at
-        # one round of the 10-minute replay); Huber's optimum does not (docs/online.md). Not first: from the
-        # initial track, Huber's pull of far-off speakers on the whole path left four speakers of a 3D seed
-        # metres off
-        log.info("%.2f %% of the arrivals beyond %g sigma: on through the Huber optimum", 100 * share, OUTLIER_SIGMAS)
+        # where it started (the initial track here, iSAM2's estimate in the online polish: 10.7-10.8 mm apart
+        # at one round of the 10-minute recording); from Huber's optimum they end in the same one
+        # (docs/backend.md, "Solvers"). Not first: from the initial track, Huber's pull of far-off speakers
+        # on the whole path left four speakers of a 3D seed metres off
+        log.info("echoes beyond %g sigma: the batch solve passes through the Huber optimum", OUTLIER_SIGMAS)
         tb = time.perf_counter()
         huber = problem.batch_graph(frame, K, huber=True)
         t_build += time.perf_counter() - tb
         result, _ = again(huber, result)
         result, final = again(graph, result)
-    info["huber_detour"] = bool(gcfg.robust == "cauchy" and share > HUBER_DETOUR_SHARE)
+    info["huber_detour"] = detour
     for p in range(refit_passes(problem)):
         # without odometry first the motion within each round from the solved track (constant velocity); then
         # per-speaker noise from the residuals (first fit), the late-side kernel's weights; then solve again
@@ -249,8 +249,6 @@ def estimate_from_state(problem: Problem, st: State, marg: dict, info: dict) -> 
     ds, r = problem.ds, problem.rounds
     c = ds.speed_of_sound_mps
     res = problem.residuals(st)
-    # 3 sigma of each arrival's own noise model (per-speaker sigma, SNR factor)
-    sigma = problem.speaker_sigma_m[r.speaker[problem.m_idx]] * problem.arrival_scale[problem.m_idx]
     ids = ds.speaker_ids
     speakers = {ids[j]: st.speakers_m[j].copy() for j in np.nonzero(problem.active)[0]}
     # a speaker the data do not fix (huge marginal sigma, or none at all) is reported as unmapped
@@ -274,7 +272,7 @@ def estimate_from_state(problem: Problem, st: State, marg: dict, info: dict) -> 
         "reference_speaker": ids[problem.ref],
         "residual_rms_m": float(np.sqrt(np.mean(res ** 2))),
         "residual_median_abs_m": float(np.median(np.abs(res))),
-        "outlier_fraction": float(np.mean(np.abs(res) > 3 * sigma)),
+        "outlier_fraction": problem.outlier_share(st, k=3.0),  # 3 sigma of each arrival's own noise model
         "clock_offset_s": float(coef[1]), "clock_drift_ppm": float(coef[0] * 1e6),
         "latency_s": {ids[j]: float(st.latency_m[j] / c) for j in np.nonzero(problem.latency_free)[0]},
     })

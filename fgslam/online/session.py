@@ -17,8 +17,8 @@ but fed one round at a time, with only the odometry recorded so far:
    rounds older than the lag are marginalised and keep their last estimate, so
    an update costs the same at any length of recording;
 5. at the end, the batch solve of :func:`~fgslam.backend.solve.solve_batch`
-   (:func:`~fgslam.backend.solve.batch_refine`: LM, noise refit, LM) started from
-   iSAM2's last estimate (``[online] final_polish``) gives the batch solution;
+   (:func:`~fgslam.backend.solve.batch_refine`: LM, with echoes through the Huber
+   optimum, noise refit, LM) started from iSAM2's last estimate (``[online] final_polish``) gives the batch solution;
    without it the result is iSAM2's own estimate after its final refinement
    (:meth:`~fgslam.backend.isam2.Isam2Tracker.finish`).
 
@@ -321,6 +321,7 @@ class OnlineSession:
             marg = marginals(problem, graph, values, K, ordering)
             moved = np.linalg.norm(final.position_m - isam2.position_m, axis=1)
             polish = {"s": time.perf_counter() - t0, "iterations": lm.get("iterations"),
+                      "huber_detour": lm.get("huber_detour", False),
                       "moved_max_m": float(moved.max()), "moved_median_m": float(np.median(moved)),
                       "speakers_moved_max_m": float(np.nanmax(np.linalg.norm(final.speakers_m - isam2.speakers_m,
                                                                              axis=1)))}
