@@ -26,6 +26,9 @@ to be unique and close to the truth. Tolerances (physical units):
   next pass (from a 10 cm start, the fitted sigma is then below
   ``NOISE_FIT_MAX_M`` = 2 cm; the simulated timing noise is 1 cm, and the
   residuals of 4 speakers fixing x, y and the offset of a round are smaller);
+* with 10 % echo outliers and a 10 s lag the finish goes through the Huber
+  optimum as the batch does and ends within ``VS_BATCH_M`` of it (0.5 mm;
+  without that pass the two ended in different optima, 24 cm apart);
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -65,6 +68,14 @@ def _largest_difference(a, b) -> float:
 
 def _synthetic(duration_s: float):
     return make_dataset(SyntheticConfig(seed=11, duration_s=duration_s, arrival_sigma_s=10e-6))[0]
+
+
+def test_fixed_lag_finish_with_echoes_ends_at_the_batch_optimum():
+    ds, _ = make_dataset(SyntheticConfig(seed=3, outlier_rate=0.1, duration_s=40.0))
+    batch = solve_batch(ds, {})
+    est = solve_isam2(ds, {"isam2": dataclasses.replace(QUIET, lag_s=10.0)})
+    assert batch.info["huber_detour"] and est.info["final_huber_passes"] == 1
+    assert _largest_difference(batch, est) < VS_BATCH_M
 
 
 def test_speaker_segments_change_only_the_cost():
