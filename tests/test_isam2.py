@@ -27,8 +27,8 @@ to be unique and close to the truth. Tolerances (physical units):
   ``NOISE_FIT_MAX_M`` = 2 cm; the simulated timing noise is 1 cm, and the
   residuals of 4 speakers fixing x, y and the offset of a round are smaller);
 * with 10 % echo outliers and a 10 s lag the finish goes through the Huber
-  optimum as the batch does and ends within ``VS_BATCH_M`` of it (0.5 mm;
-  without that pass the two ended in different optima, 24 cm apart);
+  optimum as the batch does and ends within ``VS_BATCH_M`` of it (measured
+  0.5 mm; without that pass the two ended in different optima, 24 cm apart);
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so

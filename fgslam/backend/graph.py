@@ -42,7 +42,8 @@ log = logging.getLogger(__name__)
 TIGHT_SIGMA = 1e-4  #: sigma of priors that fix a gauge or an exactly known value (m or rad)
 LINK_SIGMA_M = 1e-5  #: sigma of the exact link C = B + D, m
 #: the batch solves detour through the Huber optimum when more than this share of the arrivals lies beyond
-#: OUTLIER_SIGMAS of their speaker's robust sigma after the first solve (echoes; Gaussian noise leaves ~1e-6)
+#: OUTLIER_SIGMAS of their speaker's robust sigma after the first solve (echoes; Gaussian noise leaves ~1e-6);
+#: the iSAM2 finish decides it at its own estimate, so near the threshold one solver may detour and not the other
 HUBER_DETOUR_SHARE = 1e-3
 OUTLIER_SIGMAS = 5.0
 #: reweighting passes for the late-side kernel (``late_robust_k``) after the first noise refit; each pass

@@ -214,7 +214,7 @@ class Isam2Tracker:
         self.predict_ms: list[float] = []
         self.rebootstraps = 0
         self.final_resolves = 0  # fixed lag: batch re-solves at finish (:meth:`_relinearize_stale`)
-        self.final_huber_passes = 0  # fixed lag: batch re-solves through the Huber optimum (:meth:`_huber_detour`)
+        self.final_huber_passes = 0  # finish: batch re-solves through the Huber optimum (:meth:`_huber_detour`)
         #: model refits at finish that changed the model (:meth:`refit_noise`; without odometry the first,
         #: the within-round motion from the track, always counts)
         self.refit_passes = 0
@@ -417,8 +417,10 @@ class Isam2Tracker:
     def finish(self) -> gtsam.Values:
         """Final iterations; the estimate of every round so far and of the speakers and latencies.
 
-        iSAM2 iterates to convergence (:meth:`_converge`), the noise model is
-        refitted there as the batch does after its first solve
+        iSAM2 iterates to convergence (:meth:`_converge`); with echoes everything
+        is solved again in batch through the Huber optimum (:meth:`_huber_detour`),
+        as the batch does after its first solve; the noise model is
+        refitted there as the batch does next
         (:meth:`refit_noise`), and iSAM2 iterates to convergence again. Fixed
         lag, before and after the refit: when a speaker has moved more than
         ``STALE_LINEARIZATION_M`` from the linearisation point the marginal
@@ -452,14 +454,17 @@ class Isam2Tracker:
         return result
 
     def _huber_detour(self, n: int) -> None:
-        """Fixed lag, with echoes: every factor so far solved in batch through the Huber optimum, then with the
-        configured kernel, and the smoother restarted there, as the batch solver does after its first solve
+        """With echoes: every factor so far solved in batch through the Huber optimum, then with the configured
+        kernel, and the solver restarted there, as the batch solver does after its first solve
         (:func:`~fgslam.backend.solve.batch_refine`); ``info["final_huber_passes"]`` counts it.
 
-        Full iSAM2 keeps its own estimate: the Huber graph is built anew from the
-        problem, without the speaker segments' keys and ties that ``graph_all`` has.
+        Skipped once speaker segments exist (full iSAM2 past ``segment_rounds``):
+        the Huber graph is built anew from the problem, without the segments'
+        keys and ties that ``graph_all`` has. The gate is decided here at iSAM2's
+        estimate, in the batch at its first solution: near ``HUBER_DETOUR_SHARE``
+        one may take the detour and the other not.
         """
-        if self.segment_rounds:
+        if self._rekey:
             return
         cur = self.current(self.st, n)
         if not self.problem.huber_detour(self.problem.state(cur, n, self.st), n):
