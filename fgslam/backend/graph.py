@@ -178,7 +178,7 @@ class Problem:
         self._noise_cache: dict = {}
         #: the initial windows use Huber: convex, so a far-off start cannot let a speaker run away
         #: (a redescending kernel such as Cauchy gives far residuals almost no weight)
-        self._range_noise_init = _robust(GraphConfig(robust="huber", robust_k=cfg.robust_k), base)
+        self._range_noise_init = _robust("huber", cfg.robust_k, base)
         self._link_noise = gtsam.noiseModel.Isotropic.Sigma(1, LINK_SIGMA_M)
         self._zero = gtsam.Values()  # linearisation point of the linear factors
         self._zero_keys: set[int] = set()
@@ -248,8 +248,8 @@ class Problem:
         key = (j, q, huber)
         noise = self._noise_cache.get(key)
         if noise is None:
-            cfg = GraphConfig(robust="huber", robust_k=self.cfg.robust_k) if huber else self.cfg
-            noise = _robust(cfg, gtsam.noiseModel.Isotropic.Sigma(1, float(self.speaker_sigma_m[j]) * q))
+            noise = _robust("huber" if huber else self.cfg.robust, self.cfg.robust_k,
+                            gtsam.noiseModel.Isotropic.Sigma(1, float(self.speaker_sigma_m[j]) * q))
             self._noise_cache[key] = noise
         return noise
 
@@ -280,13 +280,13 @@ class Problem:
     def residuals(self, st: State, n: int | None = None) -> np.ndarray:
         """Residuals ``|x + R off - s| + b + d - z`` (m) of the used arrivals ``m_idx`` (of the first ``n`` rounds)."""
         r = self.rounds
-        m = self.m_idx if n is None else self.m_idx[r.round_idx[self.m_idx] < n]
+        m = self.used_arrivals(n)
         i, j = r.round_idx[m], r.speaker[m]
         rot = rotation(st.yaw_rad[i], self.d)
         p = st.position_m[i] + np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
         return np.linalg.norm(p - st.speakers_m[j], axis=1) + st.bias_m[i] + st.latency_m[j] - r.range_m[m]
 
-    def _used(self, n: int | None) -> np.ndarray:
+    def used_arrivals(self, n: int | None = None) -> np.ndarray:
         """Indices of the used arrivals (of the first ``n`` rounds)."""
         return self.m_idx if n is None else self.m_idx[self.rounds.round_idx[self.m_idx] < n]
 
@@ -294,7 +294,7 @@ class Problem:
                       speaker_sigma_m: np.ndarray | None = None) -> float:
         """Share of the used arrivals (first ``n`` rounds) whose residual at ``st`` exceeds ``k`` times their
         range sigma: the speaker's (``speaker_sigma_m`` (J,) m, default the model's) times the SNR factor."""
-        m = self._used(n)
+        m = self.used_arrivals(n)
         if not len(m):
             return 0.0
         spk = self.speaker_sigma_m if speaker_sigma_m is None else speaker_sigma_m
@@ -310,7 +310,7 @@ class Problem:
         Echoes barely move it, so residuals many of these sigmas out are outliers
         whatever the timing noise.
         """
-        m = self._used(n)
+        m = self.used_arrivals(n)
         res = np.abs(self.residuals(st, n)) / self.arrival_scale[m]
         spk = self.rounds.speaker[m]
         sigma = self.speaker_sigma_m.copy()
@@ -362,7 +362,7 @@ class Problem:
         kl = self.cfg.late_robust_k
         if kl <= 0 or self.cfg.robust == "none":
             return False
-        m = self._used(n)
+        m = self.used_arrivals(n)
         sigma = self.speaker_sigma_m[self.rounds.speaker[m]] * self.arrival_scale[m]
         res = self.residuals(st, n)
         u = np.abs(res) / sigma
@@ -643,11 +643,12 @@ class Problem:
                               "a known position)")
 
 
-def _robust(cfg: GraphConfig, base):
-    if cfg.robust == "none":
+def _robust(kind: str, k: float, base):
+    """``base`` with the robust kernel ``kind`` ("huber", "cauchy"; "none": ``base`` itself) of width ``k``."""
+    if kind == "none":
         return base
-    est = (gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k) if cfg.robust == "huber"
-           else gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k))
+    est = (gtsam.noiseModel.mEstimator.Huber.Create(k) if kind == "huber"
+           else gtsam.noiseModel.mEstimator.Cauchy.Create(k))
     return gtsam.noiseModel.Robust.Create(est, base)
 
 

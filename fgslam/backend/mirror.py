@@ -97,7 +97,7 @@ def mirror_candidates(problem: Problem, st: State, n: int, centre: np.ndarray, n
     mirror fit is another point, highest gain first.
     """
     r = problem.rounds
-    m_all = problem.m_idx[r.round_idx[problem.m_idx] < n]
+    m_all = problem.used_arrivals(n)
     out = []
     for j in np.nonzero(problem.active & ~problem.known)[0]:
         m = m_all[r.speaker[m_all] == j]
@@ -220,7 +220,7 @@ def resolve_mirrors(problem: Problem, st: State, n: int, values: gtsam.Values,
 
 def _path(problem: Problem, st: State, n: int) -> np.ndarray:
     """Microphone positions at the arrivals of rounds [0, n), at most ``MAX_ARRIVALS`` evenly spread, (m, d) m."""
-    m = problem.m_idx[problem.rounds.round_idx[problem.m_idx] < n]
+    m = problem.used_arrivals(n)
     return sensor_positions(problem, st, m[::-(-len(m) // MAX_ARRIVALS)])
 
 

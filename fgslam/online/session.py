@@ -18,7 +18,8 @@ but fed one round at a time, with only the odometry recorded so far:
    an update costs the same at any length of recording;
 5. at the end, the batch solve of :func:`~fgslam.backend.solve.solve_batch`
    (:func:`~fgslam.backend.solve.batch_refine`: LM, with echoes through the Huber
-   optimum, noise refit, LM) started from iSAM2's last estimate (``[online] final_polish``) gives the batch solution;
+   optimum, noise refit, LM) started from iSAM2's last estimate
+   (``[online] final_polish``) gives the batch solution;
    without it the result is iSAM2's own estimate after its final refinement
    (:meth:`~fgslam.backend.isam2.Isam2Tracker.finish`).
 
