@@ -58,6 +58,9 @@ def test_scenario_file_and_flags(tmp_path):
     # refused before the stream opens (it used to come at the bootstrap, after a screenful of progress)
     (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "isam2.lag_s=0.1"],
      "[isam2] lag_s = 0.1, expected 0 (full iSAM2) or at least 3 emission periods"),
+    # TOML's nan: every float setting refuses it (lag_s = nan used to run a smoother with a NaN lag)
+    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "isam2.lag_s=nan"],
+     "[isam2].lag_s = nan, expected a finite number"),
 ])
 def test_bad_input_one_line_exit_2(args, expected):
     res = run_cli(*args)
