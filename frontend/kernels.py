@@ -1100,7 +1100,11 @@ def pick_first_paths(js, env, z, bound, lo_w, hi_w, median_in, level0, dyn, cfar
             jump[a] = late < -gate_s[a]
         status[a], index[a], floor_o[a] = 1, c, floor
         snr_db[a], rel_db[a] = 10 * np.log10(pw / floor), 10 * np.log10(pw / strongest)
-        lp = later_peaks(cand, power, c, reach, max_later)
+        # the later paths to fit with it: not within half a main lobe of it, where an envelope maximum is
+        # the first path itself, displaced by a stronger path's side lobes (CLEAN picks c on the residual):
+        # fitted as a second path there it made the pair ill-conditioned (up to 10 us off, noise-free)
+        sep = lobe // 4
+        lp = later_peaks(cand, power, c + sep, reach - sep, max_later)
         n_later[a] = lp.shape[0]
         later[a, :lp.shape[0]] = lp
     return status, index, snr_db, rel_db, floor_o, median_o, level_o, jump, later, n_later

@@ -28,8 +28,10 @@ FS_HZ = 48000
 PERIOD_S = 0.1
 #: noise-free timing tolerance (integer and fractional delays)
 CLEAN_TOL_S = 1e-6
-#: noise-free timing tolerance with a reflection 2 ms after the direct path, stronger than it
-ECHO_TOL_S = 5e-6
+#: noise-free timing tolerance with reflections 2 and 4.5 ms after the direct path, stronger than it
+#: (measured 1.2 us with 10 ms chirps, 1.4 us with 30 ms; 7.3 us with 30 ms when a later path within the
+#: first path's main lobe was fitted beside it)
+ECHO_TOL_S = 2e-6
 #: streaming vs batch
 STREAM_TOL_S = 1e-6
 #: a round reported this much after lookahead_s of audio past its last chirp, at most (track error, rounding)
@@ -44,7 +46,8 @@ KEPT_AUDIO_S = 1.0
 TWO_PATH_TOL_S = 1e-6
 TWO_PATH_AMP_TOL = 0.01
 
-BANK = design_bank(4)
+#: 10 ms chirps (the default was 10 ms until 13 Dec 2026): the schedule below keeps them apart in time
+BANK = design_bank(4, duration_s=0.010)
 CHIRPS = [waveform(c, FS_HZ) for c in BANK]
 
 
@@ -61,8 +64,9 @@ def schedule(n_rounds: int, first_s: float = 0.1, drift_ppm: float = 0.0, seed: 
     return first_s + k * PERIOD_S * (1 + drift_ppm * 1e-6) + base + motion
 
 
-def run(x: np.ndarray, first_s: float | None = 0.1, block: int | None = None, cfg: FrontendConfig | None = None):
-    det = StreamingDetector(CHIRPS, FS_HZ, cfg, period_s=PERIOD_S, first_s=first_s)
+def run(x: np.ndarray, first_s: float | None = 0.1, block: int | None = None, cfg: FrontendConfig | None = None,
+        chirps: list[np.ndarray] | None = None):
+    det = StreamingDetector(chirps or CHIRPS, FS_HZ, cfg, period_s=PERIOD_S, first_s=first_s)
     block = block or len(x)
     out = []
     for s in range(0, len(x), block):
@@ -190,10 +194,13 @@ def test_clean_recording_all_rounds_exact():
     assert np.max(np.abs(errors(found, truth))) < CLEAN_TOL_S
 
 
-def test_echo_stronger_than_direct_path_yields_direct_path():
+@pytest.mark.parametrize("chirp_s", [0.010, 0.030])
+def test_echo_stronger_than_direct_path_yields_direct_path(chirp_s):
+    # (30 ms: the default bank; its chirps overlap in time here, so the cross-talk is in it too)
+    chirps = [waveform(c, FS_HZ) for c in design_bank(4, duration_s=chirp_s)]
     truth = schedule(20)
     echoes = [[(0.002, 2.0), (0.0045, 1.2)]] * 4  # reflections 69 cm and 154 cm longer, louder than direct
-    found = run(recording(CHIRPS, FS_HZ, truth, 2.3, echoes=echoes))
+    found = run(recording(chirps, FS_HZ, truth, 2.3, echoes=echoes), chirps=chirps)
     assert len(found) == 80
     assert np.max(np.abs(errors(found, truth))) < ECHO_TOL_S
     assert min(a.rel_db for a in found) < -5.0  # the pick was not the strongest peak
