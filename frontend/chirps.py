@@ -70,7 +70,7 @@ def lfm_at(chirp: Chirp, t_s: np.ndarray) -> np.ndarray:
 DESIGNS = ("subbands", "pairs")
 
 
-def design_bank(n_speakers: int, band_hz: tuple[float, float] = DEFAULT_BAND_HZ, duration_s: float = 0.010,
+def design_bank(n_speakers: int, band_hz: tuple[float, float] = DEFAULT_BAND_HZ, duration_s: float = 0.030,
                 taper: float = 0.2, guard_hz: float = 50.0, design: str = "subbands") -> list[Chirp]:
     """A chirp per speaker in ``band_hz``: linear sweeps, alternating up and down.
 
@@ -80,7 +80,11 @@ def design_bank(n_speakers: int, band_hz: tuple[float, float] = DEFAULT_BAND_HZ,
     band_hz : (float, float)
         Band of the bank, Hz.
     duration_s, taper : float
-        Every chirp's duration (s) and Tukey window fraction.
+        Every chirp's duration (s) and Tukey window fraction. 30 ms since 13 Dec 2026
+        (10 ms before): at one loudness three times the energy, and sharper band
+        edges (cross-talk -41 dB instead of -29 dB with 4 speakers); the frontend
+        benchmark's median and p95 fell by a fifth to a third (docs/frontend.md,
+        "Chirp length").
     guard_hz : float
         Left free between neighbouring sub-bands, Hz.
     design : str

@@ -1,7 +1,7 @@
 """Chirp-bank designs (bands, measured cross-talk) and tracks against a neighbour's cross-talk in a room.
 
 The room test simulates the 4-speaker benchmark room (6 x 4.5 x 3 m, RT60 0.15 s,
-10 dB in-band SNR, seed 1): in rounds 12-20 and 32-33 the speakers in the
+10 dB in-band SNR, seed 1, 10 ms chirps): in rounds 12-20 and 32-33 the speakers in the
 neighbouring bands of speaker 1 arrive 0-4 ms from it, and their cross-talk once
 pulled speaker 1's track up to 3.5 ms early, after which its true arrivals were
 dropped as late (8 rounds in a row).
@@ -88,8 +88,9 @@ def found_share(ds, arr) -> tuple[np.ndarray, int]:
 
 
 def test_neighbour_cross_talk_does_not_pull_a_track(tmp_path):
+    # the 10 ms chirps of the benchmark where it was found (the default was 10 ms until 13 Dec 2026)
     sc = Scenario(seed=1, rt60_s=0.15, snr_db=10.0, speakers=4, room_m=[6.0, 4.5, 3.0], duration_s=6.0,
-                  latency_ms=1.0)
+                  latency_ms=1.0, chirp_s=0.010)
     ds = load_dataset(simulate(sc, tmp_path / "room", progress=False))
     share, wrong = found_share(ds, detect(ds, FrontendConfig(), progress=False))
     assert np.all(share >= ROOM_FOUND_SHARE) and wrong == 0, (share, wrong)

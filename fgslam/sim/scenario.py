@@ -49,7 +49,7 @@ class Scenario:
     height_m: float = _opt(1.2, "height of speakers and microphone in 2D, m")
     band_hz: list[float] = _list_opt([16500.0, 23500.0], "chirp band low, high in Hz (disjoint sub-bands, "
                                                          "alternating up/down sweeps)")
-    chirp_s: float = _opt(0.010, "chirp duration in s")
+    chirp_s: float = _opt(0.030, "chirp duration in s")
     taper: float = _opt(0.2, "Tukey window fraction of each chirp, 0..1")
     period_s: float = _opt(0.1, "emission period in s (all speakers emit together)")
     first_s: float = _opt(0.1, "nominal time of the first emission on the recording clock in s")
