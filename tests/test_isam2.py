@@ -29,6 +29,11 @@ to be unique and close to the truth. Tolerances (physical units):
 * with 10 % echo outliers and a 10 s lag the finish goes through the Huber
   optimum as the batch does and ends within ``VS_BATCH_M`` of it (measured
   0.5 mm; without that pass the two ended in different optima, 24 cm apart);
+* without odometry, with estimated latencies and 10 % echo outliers, both
+  solvers take the within-round motion from their solution before the Huber
+  detour (seed 5: within ``VS_BATCH_M`` of batch, measured 0.29 mm; 17.4 mm
+  when the detour used each round's motion as it was when the round came in
+  (iSAM2) or from the initial track (batch));
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -74,6 +79,15 @@ def test_fixed_lag_finish_with_echoes_ends_at_the_batch_optimum():
     ds, _ = make_dataset(SyntheticConfig(seed=3, outlier_rate=0.1, duration_s=40.0))
     batch = solve_batch(ds, {})
     est = solve_isam2(ds, {"isam2": dataclasses.replace(QUIET, lag_s=10.0)})
+    assert batch.info["huber_detour"] and est.info["final_huber_passes"] == 1
+    assert _largest_difference(batch, est) < VS_BATCH_M
+
+
+def test_no_odometry_detour_takes_the_motion_from_the_solution_first():
+    ds, _ = make_dataset(SyntheticConfig(seed=5, duration_s=30.0, odometry=False, known_speakers=3, latency_ms=0.3,
+                                         outlier_rate=0.1, arrival_sigma_s=20e-6))
+    cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": QUIET}
+    batch, est = solve_batch(ds, cfg), solve_isam2(ds, cfg)
     assert batch.info["huber_detour"] and est.info["final_huber_passes"] == 1
     assert _largest_difference(batch, est) < VS_BATCH_M
 

@@ -14,7 +14,10 @@ any, iSAM2's final estimate comes from them. ``--isam2-lag-s 0`` runs full
 iSAM2 (no re-solves at finish).
 To tell backend from frontend errors, the last column scores the frontend's
 arrivals against groundtruth/arrivals.csv (scoring only): the share of arrivals
-more than 10 cm (c x time) off, for the worst speaker.
+more than 10 cm (c x time) off, for the worst speaker. Each case runs on three
+simulation seeds (``--seeds``): one seed's speaker layout, path and noise can
+flatter a case (10 ms chirps, 2d-rt0.5-snr5: speaker error max 1.7 / 8.7 / 2.3 cm
+on seeds 1 / 2 / 3); the summary table gives the worst seed per figure.
 
 Scaling: synthetic arrivals (``fgslam.backend.synthetic``, 4 speakers, 0.1 s
 rounds) at 1k / 5k / 10k rounds: batch solve time (initialisation, graph
@@ -25,8 +28,8 @@ iSAM2-vs-batch distance over every pose and speaker.
 
 Simulated datasets and their arrivals are cached in /tmp/fgslam-bench-cache/bank-<digest of the chirp bank>.
 
-    python experiments/bench/backend.py            # all cases + scaling 1k/5k/10k
-    python experiments/bench/backend.py --quick    # two cases + scaling 1k
+    python experiments/bench/backend.py            # all cases on seeds 1-3 + scaling 1k/5k/10k
+    python experiments/bench/backend.py --quick    # two cases (seed 1) + scaling 1k
     python experiments/bench/backend.py --no-scaling --isam2-lag-s 0   # the cases with full iSAM2
 """
 
@@ -37,7 +40,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -185,6 +188,28 @@ def _difference(batch, isam) -> float:
                    if s in isam.speakers))
 
 
+#: targets per dimension: speaker error median, max, trajectory RMSE, m; and iSAM2 vs batch, m
+CASE_TARGETS = {2: (0.02, 0.05, 0.03), 3: (0.05, 0.10, 0.05)}
+ISAM2_VS_BATCH_M = 0.01
+
+
+def summary(results: list[tuple[Case, dict]], seeds: list[int]) -> None:
+    """Per case, the worst over the seeds of each target's figure, and on how many seeds it is met."""
+    print(f"\nworst over seeds {','.join(map(str, seeds))} (met: seeds meeting the target, of {len(seeds)})")
+    head = (f"{'case':<32}{'spk med':>9}{'met':>4}{'spk max':>9}{'met':>4}{'RMSE':>8}{'met':>4}{'|iS-b|':>8}{'met':>4}"
+            f"{'all':>5}")
+    print(head + "\n" + "-" * len(head))
+    for name in dict.fromkeys(c.name for c, _ in results):
+        case = next(c for c, _ in results if c.name == name)
+        rows = [r for c, r in results if c.name == name]
+        limits = CASE_TARGETS[case.dimension] + (ISAM2_VS_BATCH_M,)
+        cols = [[r[k] for r in rows] for k in ("spk_med", "spk_max", "rmse", "diff")]
+        met = [sum(v <= lim for v in col) for col, lim in zip(cols, limits)]
+        every = sum(all(r[k] <= lim for k, lim in zip(("spk_med", "spk_max", "rmse", "diff"), limits)) for r in rows)
+        print(f"{case.name:<32}" + "".join(f"{max(col) * 100:>7.2f}cm{m:>4d}" for col, m in zip(cols, met))
+              + f"{every:>5d}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="two cases and the 1k scaling run")
@@ -193,6 +218,8 @@ def main() -> None:
     ap.add_argument("--no-cases", action="store_true", help="only the scaling run")
     ap.add_argument("--isam2-lag-s", type=float, default=30.0,
                     help="[isam2] lag_s of the cases' iSAM2 runs (default 30; 0 = full iSAM2)")
+    ap.add_argument("--seeds", default=None,
+                    help="comma-separated simulation seeds, each case run on each (default 1,2,3; --quick: 1)")
     ap.add_argument("--truth-arrivals", action="store_true",
                     help="diagnostic: feed the backend groundtruth/arrivals.csv instead of the frontend's output "
                          "(not an end-to-end result)")
@@ -211,14 +238,20 @@ def main() -> None:
             f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}{'re-solves':>14}{'arr>10cm':>9}")
     if cases:
         print(head + "\n" + "-" * len(head))
-    for case in cases:
-        r = run_case(case, args.duration_s, args.truth_arrivals, args.isam2_lag_s)
+    seeds = [int(s) for s in (args.seeds or ("1" if args.quick else "1,2,3")).split(",")]
+    results = []
+    for case, seed in [(c, s) for c in cases for s in seeds]:
+        r = run_case(replace(case, seed=seed), args.duration_s, args.truth_arrivals, args.isam2_lag_s)
+        r["case"] = f"{case.name} s{seed}"
+        results.append((case, r))
         u = r["upd"]
         print(f"{r['case']:<32}{r['spk_med'] * 100:>7.2f}cm{r['spk_max'] * 100:>7.2f}cm{r['rmse'] * 100:>6.2f}cm"
               f"{r['rmse_al'] * 100:>7.2f}cm{r['i_spk_max'] * 100:>6.2f}cm{r['i_rmse'] * 100:>7.2f}cm"
               f"{r['diff'] * 100:>6.2f}cm{r['batch_s']:>7.2f}s{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}"
               f"{r['resolves']:>6d} + {r['rebootstraps']:<1d} + {r['mirror']:<1d}{r['fe_off'] * 100:>8.0f}%",
               flush=True)
+    if results:
+        summary(results, seeds)
     if args.no_scaling:
         return
     if cases:

@@ -419,7 +419,9 @@ class Isam2Tracker:
 
         iSAM2 iterates to convergence (:meth:`_converge`); with echoes everything
         is solved again in batch through the Huber optimum (:meth:`_huber_detour`),
-        as the batch does after its first solve; the noise model is
+        as the batch does after its first solve (without odometry after the
+        within-round motion is taken from the estimate, the refit's pass 0, as
+        there); the noise model is
         refitted there as the batch does next
         (:meth:`refit_noise`), and iSAM2 iterates to convergence again. Fixed
         lag, before and after the refit: when a speaker has moved more than
@@ -440,8 +442,12 @@ class Isam2Tracker:
         # solution, and the 3D hall's estimate was 21 cm from it after the last update (full iSAM2)
         self._relinearize_stale(n)
         self._converge()
+        first = 0
+        if not self.problem.has_odometry and self._detour_due(n):
+            self.refit_passes += self.refit_noise(range(1))  # the within-round motion from this estimate first
+            first = 1
         self._huber_detour(n)
-        self.refit_passes += self.refit_noise()
+        self.refit_passes += self.refit_noise(range(first, refit_passes(self.problem)))
         self._relinearize_stale(n)
         result = self._converge()
         if self.lag_s > 0:
@@ -464,14 +470,17 @@ class Isam2Tracker:
         estimate, in the batch at its first solution: near ``HUBER_DETOUR_SHARE``
         one may take the detour and the other not.
         """
-        if self._rekey:
+        if not self._detour_due(n):
             return
         cur = self.current(self.st, n)
-        if not self.problem.huber_detour(self.problem.state(cur, n, self.st), n):
-            return
         self.final_huber_passes += 1
         cur = self._solve_all(cur, n, "iSAM2 finish (Huber)", graph=self.problem.batch_graph(self.frame, n, huber=True))
         self._resolve_all(cur, n)
+
+    def _detour_due(self, n: int) -> bool:
+        """Does the finish take the Huber detour (:meth:`_huber_detour`) at the current estimate?"""
+        return not self._rekey and self.problem.huber_detour(self.problem.state(self.current(self.st, n), n,
+                                                                                self.st), n)
 
     def _converge(self) -> gtsam.Values:
         """iSAM2's own iterations until no coordinate moves by more than ``CONVERGED_M``; the estimate.
@@ -513,8 +522,10 @@ class Isam2Tracker:
                 break
         return result
 
-    def refit_noise(self) -> int:
+    def refit_noise(self, which: range | None = None) -> int:
         """The batch solve's noise model at the current estimate; the number of passes that changed it.
+
+        ``which``: the passes to run (default all, ``range(refit_passes(problem))``).
 
         As :func:`fgslam.backend.solve.batch_refine` does after its first solve:
         each speaker's range sigma from the residuals of every round so far,
@@ -533,7 +544,7 @@ class Isam2Tracker:
         """
         problem, n = self.problem, self.n_rounds
         passes = 0
-        for p in range(refit_passes(problem)):
+        for p in which if which is not None else range(refit_passes(problem)):
             st = problem.state(self.current(self.st, n), n, self.st)
             if not refit_model(problem, st, n, p):
                 break

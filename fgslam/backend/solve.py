@@ -94,7 +94,10 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     ``info["mirror_ambiguous"]`` (and a warning). With the Cauchy kernel and echoes
     in the far tails (:meth:`Problem.huber_detour`) LM then runs with the Huber
     kernel and with Cauchy again (``info["huber_detour"]``), so that solves from
-    different starts end in the same optimum. Then
+    different starts end in the same optimum; without odometry the within-round
+    motion is first taken from the solution (the refit's pass 0, and LM), as the
+    iSAM2 finish does: a detour with each solver's own stale motion left them
+    apart (synthetic, latencies, 10 % echoes: 17.4 mm, 0.3 mm now). Then
     (:func:`~fgslam.backend.isam2.refit_model`), without
     odometry the motion within each round is first taken from the solved track
     (constant velocity) and LM runs again; then each speaker's range sigma is
@@ -133,6 +136,13 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
         result, final = again(graph, result)
     detour = problem.huber_detour(final)
+    first = 0
+    if detour and not problem.has_odometry:
+        # the within-round motion from this solution first (refit pass 0), as the iSAM2 finish does
+        first = 1
+        problem.velocity_offsets(final, 0, K)
+        graph = problem.batch_graph(frame, K)
+        result, final = again(graph, result)
     if detour:
         # through the Huber optimum, then back to Cauchy: with echoes in the far tails the redescending kernel
         # has a local minimum wherever an echo's weight can go either way, and which one LM ends in depends on
@@ -147,7 +157,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         result, _ = again(huber, result)
         result, final = again(graph, result)
     info["huber_detour"] = detour
-    for p in range(refit_passes(problem)):
+    for p in range(first, refit_passes(problem)):
         # without odometry first the motion within each round from the solved track (constant velocity); then
         # per-speaker noise from the residuals (first fit), the late-side kernel's weights; then solve again
         if not refit_model(problem, final, None, p):
