@@ -128,9 +128,9 @@ def cross_talk_db(chirps: list[Chirp], fs_hz: float, root: Path | None = None) -
     ndarray, (n, n)
         Entry (i, j): peak envelope power of chirp i in speaker j's filter over chirp i's
         own peak power, dB (0 on the diagonal). The default disjoint bank
-        (``design_bank``, 10 ms, 50 Hz guard) measures -28.6 dB for neighbouring bands
-        with 4 speakers and -25.8 dB with 6 at 48 kHz (-30.9 / -28.4 dB with the former
-        200 Hz guard), and below -60 dB for bands further apart.
+        (``design_bank``, 30 ms, 50 Hz guard) measures -41.3 dB for neighbouring bands
+        with 4 speakers and -36.1 dB with 6 at 48 kHz (10 ms: -28.6 / -25.8 dB; with the
+        former 200 Hz guard -30.9 / -28.4 dB), and below -60 dB for bands further apart.
     """
     from frontend.matched import MatchedFilterBank
 

@@ -32,6 +32,10 @@ CLEAN_TOL_S = 1e-6
 #: (measured 1.2 us with 10 ms chirps, 1.4 us with 30 ms; 7.3 us with 30 ms when a later path within the
 #: first path's main lobe was fitted beside it)
 ECHO_TOL_S = 2e-6
+#: the same with 6 speakers (30 ms chirps) and the 2 ms reflection alone (measured 1.9 us; 207 us when the
+#: later paths' separation from the first path was rounded down to one decimated sample). With the second
+#: reflection as well 24.5 us: not understood yet (docs/frontend.md, "Known limits")
+ECHO6_TOL_S = 3e-6
 #: streaming vs batch
 STREAM_TOL_S = 1e-6
 #: a round reported this much after lookahead_s of audio past its last chirp, at most (track error, rounding)
@@ -204,6 +208,21 @@ def test_echo_stronger_than_direct_path_yields_direct_path(chirp_s):
     assert len(found) == 80
     assert np.max(np.abs(errors(found, truth))) < ECHO_TOL_S
     assert min(a.rel_db for a in found) < -5.0  # the pick was not the strongest peak
+
+
+def test_echo_stronger_than_direct_path_six_speakers():
+    # the default 30 ms bank for 6 speakers: decimation 8, a main lobe of 6 samples, so the later paths'
+    # separation from the first path (a quarter of it) must round up, to 2 samples
+    chirps = [waveform(c, FS_HZ) for c in design_bank(6)]
+    rng = np.random.default_rng(0)
+    k = np.arange(20)[:, None]
+    truth = (0.1 + k * PERIOD_S + 0.0031 + 0.009 * np.arange(6) + rng.uniform(0, 1 / FS_HZ, 6)
+             + 0.0004 * np.sin(2 * np.pi * k / 50 + np.arange(6)))
+    echoes = [[(0.002, 2.0)]] * 6  # a reflection 69 cm longer, twice as loud as the direct path
+    det = StreamingDetector(chirps, FS_HZ, None, period_s=PERIOD_S, first_s=0.1)
+    found = det.push(recording(chirps, FS_HZ, truth, 2.3, echoes=echoes)) + det.flush()
+    assert len(found) == 120
+    assert np.max(np.abs(errors(found, truth))) < ECHO6_TOL_S
 
 
 def test_noisy_accuracy_and_snr():

@@ -18,9 +18,10 @@ from frontend.chirps import DEFAULT_BAND_HZ, cross_talk_db, design_bank
 from frontend.pipeline import FrontendConfig, detect
 
 FS_HZ = 48000
-#: cross-talk bounds, dB: disjoint sub-bands (measured -25.8 dB with 6 speakers); same-band
+#: cross-talk bounds, dB: disjoint sub-bands, the default 30 ms (measured -36.1 dB with 6 speakers; the 10 ms
+#: bank -25.8 dB); same-band
 #: partners of the pairs design at 10 ms / 40 ms (measured -13.3 / -20.8 dB with 6)
-SUBBANDS_MAX_DB = -25.0
+SUBBANDS_MAX_DB = -34.0
 PAIRS_10MS_MAX_DB = -12.0
 PAIRS_40MS_MAX_DB = -20.0
 #: a pair's cross-talk into the other bands at least this low, dB (measured -30.2 dB at 10 ms)

@@ -31,9 +31,15 @@ to be unique and close to the truth. Tolerances (physical units):
   0.5 mm; without that pass the two ended in different optima, 24 cm apart);
 * without odometry, with estimated latencies and 10 % echo outliers, both
   solvers take the within-round motion from their solution before the Huber
-  detour (seed 5: within ``VS_BATCH_M`` of batch, measured 0.29 mm; 17.4 mm
-  when the detour used each round's motion as it was when the round came in
-  (iSAM2) or from the initial track (batch));
+  detour: on this one seed (5) within ``VS_BATCH_M`` of batch, measured
+  0.29 mm, 17.4 mm when the detour used each round's motion as it was when the
+  round came in (iSAM2) or from the initial track (batch); a check of that
+  mechanism, not of 1 cm agreement without odometry in general (other seeds:
+  docs/backend.md, "Three seeds per case");
+* the finish completes iSAM2's Gauss-Newton iterations with LM of every
+  factor when that moves the estimate (seed 2, latencies, 10 % echoes, no
+  odometry: within ``VS_BATCH_M`` of batch, measured 0.12 mm; 22.4 mm when the
+  iterations stopped on steps below 1 mm, short of the optimum);
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -89,6 +95,15 @@ def test_no_odometry_detour_takes_the_motion_from_the_solution_first():
     cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": QUIET}
     batch, est = solve_batch(ds, cfg), solve_isam2(ds, cfg)
     assert batch.info["huber_detour"] and est.info["final_huber_passes"] == 1
+    assert _largest_difference(batch, est) < VS_BATCH_M
+
+
+def test_finish_completes_the_iterations_with_lm():
+    ds, _ = make_dataset(SyntheticConfig(seed=2, duration_s=30.0, odometry=False, known_speakers=3, latency_ms=0.3,
+                                         outlier_rate=0.1, arrival_sigma_s=20e-6))
+    cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": QUIET}
+    batch, est = solve_batch(ds, cfg), solve_isam2(ds, cfg)
+    assert est.info["final_lm"] == 1
     assert _largest_difference(batch, est) < VS_BATCH_M
 
 

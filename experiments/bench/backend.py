@@ -57,8 +57,13 @@ from fgslam.tools.results import compute_metrics  # noqa: E402
 
 #: one folder per chirp-bank design, so a changed design is simulated anew
 CACHE = Path("/tmp/fgslam-bench-cache") / f"bank-{bank_digest()}"
-TARGETS = ("targets: 2D speaker median <= 2 cm, max <= 5 cm, trajectory RMSE <= 3 cm; 3D hall speaker median "
-           "<= 5 cm, max <= 10 cm, RMSE <= 5 cm; iSAM2 within 1 cm of batch; batch 10k x 4 <= 5 s; "
+#: the cases' targets per dimension (speaker error median, max, trajectory RMSE, m) and iSAM2 vs batch, m
+CASE_TARGETS = {2: (0.02, 0.05, 0.03), 3: (0.05, 0.10, 0.05)}
+ISAM2_VS_BATCH_M = 0.01
+TARGETS = ("targets: " + "; ".join(
+    f"{'2D' if d == 2 else '3D hall'} speaker median <= {100 * m:g} cm, max <= {100 * x:g} cm, "
+    f"{'trajectory ' if d == 2 else ''}RMSE <= {100 * r:g} cm" for d, (m, x, r) in CASE_TARGETS.items())
+           + f"; iSAM2 within {100 * ISAM2_VS_BATCH_M:g} cm of batch; batch 10k x 4 <= 5 s; "
            "iSAM2 update median <= 2 ms, p95 <= 10 ms at 10k, flat from 1k to 10k")
 
 
@@ -188,9 +193,15 @@ def _difference(batch, isam) -> float:
                    if s in isam.speakers))
 
 
-#: targets per dimension: speaker error median, max, trajectory RMSE, m; and iSAM2 vs batch, m
-CASE_TARGETS = {2: (0.02, 0.05, 0.03), 3: (0.05, 0.10, 0.05)}
-ISAM2_VS_BATCH_M = 0.01
+def _seeds(text: str) -> list[int]:
+    """``--seeds``: comma-separated non-negative integers."""
+    try:
+        seeds = [int(s) for s in text.split(",")]
+    except ValueError:
+        seeds = []
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated seeds, e.g. 1,2,3")
+    return seeds
 
 
 def summary(results: list[tuple[Case, dict]], seeds: list[int]) -> None:
@@ -218,7 +229,7 @@ def main() -> None:
     ap.add_argument("--no-cases", action="store_true", help="only the scaling run")
     ap.add_argument("--isam2-lag-s", type=float, default=30.0,
                     help="[isam2] lag_s of the cases' iSAM2 runs (default 30; 0 = full iSAM2)")
-    ap.add_argument("--seeds", default=None,
+    ap.add_argument("--seeds", type=_seeds, default=None,
                     help="comma-separated simulation seeds, each case run on each (default 1,2,3; --quick: 1)")
     ap.add_argument("--truth-arrivals", action="store_true",
                     help="diagnostic: feed the backend groundtruth/arrivals.csv instead of the frontend's output "
@@ -238,7 +249,7 @@ def main() -> None:
             f"{'|iS-b|':>8}{'batch':>8}{'upd med':>9}{'p95':>7}{'max':>7}{'re-solves':>14}{'arr>10cm':>9}")
     if cases:
         print(head + "\n" + "-" * len(head))
-    seeds = [int(s) for s in (args.seeds or ("1" if args.quick else "1,2,3")).split(",")]
+    seeds = args.seeds or ([1] if args.quick else [1, 2, 3])
     results = []
     for case, seed in [(c, s) for c in cases for s in seeds]:
         r = run_case(replace(case, seed=seed), args.duration_s, args.truth_arrivals, args.isam2_lag_s)

@@ -50,6 +50,7 @@ from fgslam.online.session import OnlineSession  # noqa: E402
 from fgslam.online.source import OdometryStream  # noqa: E402
 from fgslam.tools.csvtable import read_table  # noqa: E402
 from fgslam.tools.dataset import _load_arrivals, load_dataset, replace, save_arrivals  # noqa: E402
+from frontend.chirps import waveform  # noqa: E402
 from frontend.stream import Arrival  # noqa: E402
 from fgslam.tools.results import read_tum  # noqa: E402
 
@@ -161,6 +162,7 @@ def replay(path: Path, lag_s: float) -> dict:
 
         save_arrivals(detect(ds, progress=False), ds.speaker_ids, cache)
     arr = _load_arrivals(cache, cache.name, ds.speaker_ids, True)
+    chirp_s = max(len(waveform(s.chirp, ds.audio.fs_hz, ds.root)) for s in ds.speakers) / ds.audio.fs_hz
     cfg = _config(lag_s)
     session = OnlineSession(ds, cfg, OdometryStream(ds.odometry) if ds.odometry is not None else None)
     bounds = np.searchsorted(arr.round, np.unique(arr.round))
@@ -171,8 +173,8 @@ def replay(path: Path, lag_s: float) -> dict:
                  for m in range(a, b)]
         tracking = session.tracking
         tic, tic_cpu = time.perf_counter(), time.process_time()
-        # stream time when the round is out: chirp (10 ms) + look-ahead (4 ms) + half a 512-sample block, about
-        session.add_round(group, float(arr.t_s[a:b].max()) + 0.02)
+        # stream time when the round is out: the chirp + look-ahead (4 ms) + half a 512-sample block
+        session.add_round(group, float(arr.t_s[a:b].max()) + chirp_s + 0.01)
         if tracking:
             latency.append(1e3 * (time.perf_counter() - tic))
             cpu.append(1e3 * (time.process_time() - tic_cpu))

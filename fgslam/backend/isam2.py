@@ -219,6 +219,7 @@ class Isam2Tracker:
         #: the within-round motion from the track, always counts)
         self.refit_passes = 0
         self.final_iterations_run = 0  # forced relinearisations run by :meth:`finish`
+        self.final_lm = 0  # finish: 1 when LM of every factor moved the estimate on (:meth:`_complete`)
         self.mirror_moves = 0  # speakers moved to the mirror side of the path (:meth:`_check_mirrors`)
         self.mirror_resolves = 0  # restarts at a batch solve of every round so far after a mirror move
         self._mirror_next_s = np.inf  # round time of the next mirror check, s
@@ -442,14 +443,16 @@ class Isam2Tracker:
         # solution, and the 3D hall's estimate was 21 cm from it after the last update (full iSAM2)
         self._relinearize_stale(n)
         self._converge()
-        first = 0
-        if not self.problem.has_odometry and self._detour_due(n):
+        # the gate decided once, here, as the batch decides it at its first solution
+        detour = self._detour_due(n)
+        first = int(detour and not self.problem.has_odometry)
+        if first:
             self.refit_passes += self.refit_noise(range(1))  # the within-round motion from this estimate first
-            first = 1
-        self._huber_detour(n)
+        if detour:
+            self._huber_detour(n)
         self.refit_passes += self.refit_noise(range(first, refit_passes(self.problem)))
         self._relinearize_stale(n)
-        result = self._converge()
+        result = self._complete(self._converge(), n)
         if self.lag_s > 0:
             return self.current(self.st, n, result)
         for _ in range(self.acfg.final_relinearizations):
@@ -460,27 +463,46 @@ class Isam2Tracker:
         return result
 
     def _huber_detour(self, n: int) -> None:
-        """With echoes: every factor so far solved in batch through the Huber optimum, then with the configured
-        kernel, and the solver restarted there, as the batch solver does after its first solve
-        (:func:`~fgslam.backend.solve.batch_refine`); ``info["final_huber_passes"]`` counts it.
+        """Every factor so far solved in batch through the Huber optimum, then with the configured kernel, and
+        the solver restarted there, as the batch solver does after its first solve
+        (:func:`~fgslam.backend.solve.batch_refine`); ``info["final_huber_passes"]`` counts it. Run by
+        :meth:`finish` when :meth:`_detour_due` (echoes in the far tails).
 
-        Skipped once speaker segments exist (full iSAM2 past ``segment_rounds``):
-        the Huber graph is built anew from the problem, without the segments'
-        keys and ties that ``graph_all`` has. The gate is decided here at iSAM2's
+        Not with speaker segments (full iSAM2 past ``segment_rounds``): the
+        Huber graph is built anew from the problem, without the segments' keys
+        and ties that ``graph_all`` has. The gate is decided at iSAM2's
         estimate, in the batch at its first solution: near ``HUBER_DETOUR_SHARE``
         one may take the detour and the other not.
         """
-        if not self._detour_due(n):
-            return
         cur = self.current(self.st, n)
         self.final_huber_passes += 1
         cur = self._solve_all(cur, n, "iSAM2 finish (Huber)", graph=self.problem.batch_graph(self.frame, n, huber=True))
         self._resolve_all(cur, n)
 
     def _detour_due(self, n: int) -> bool:
-        """Does the finish take the Huber detour (:meth:`_huber_detour`) at the current estimate?"""
+        """Does the finish take the Huber detour (:meth:`_huber_detour`) at the current estimate? Never once
+        speaker segments exist (:meth:`_huber_detour`)."""
         return not self._rekey and self.problem.huber_detour(self.problem.state(self.current(self.st, n), n,
                                                                                 self.st), n)
+
+    def _complete(self, result: gtsam.Values, n: int) -> gtsam.Values:
+        """LM of every factor from iSAM2's last estimate ``result``; where it moves on, the solver restarted there.
+
+        iSAM2's steps are Gauss-Newton steps on the robust costs: along a weak
+        direction they fall below ``CONVERGED_M`` (or go up and down) while the
+        cost still falls (2d-5spk-noodo: 5.4 cm from the batch solution, its
+        own factors' error 3.3 above their LM optimum). LM from there is
+        damped and iterates to its convergence; at an optimum it stops after
+        a step or two (``info["final_lm"]`` = 1 when it moved the estimate by
+        more than ``CONVERGED_M``).
+        """
+        cur = self.current(self.st, n, result)
+        solved = self._solve_all(cur, n, "iSAM2 finish (LM)")
+        if largest_change(cur, solved) <= CONVERGED_M:
+            return result
+        self.final_lm += 1
+        self._restart(solved, n)
+        return solved
 
     def _converge(self) -> gtsam.Values:
         """iSAM2's own iterations until no coordinate moves by more than ``CONVERGED_M``; the estimate.
@@ -525,7 +547,11 @@ class Isam2Tracker:
     def refit_noise(self, which: range | None = None) -> int:
         """The batch solve's noise model at the current estimate; the number of passes that changed it.
 
-        ``which``: the passes to run (default all, ``range(refit_passes(problem))``).
+        Parameters
+        ----------
+        which : range, optional
+            The passes to run (default: all, ``range(refit_passes(problem))``); the finish runs
+            pass 0 (without odometry: the within-round motion) before the Huber detour, the rest after it.
 
         As :func:`fgslam.backend.solve.batch_refine` does after its first solve:
         each speaker's range sigma from the residuals of every round so far,
@@ -602,7 +628,7 @@ class Isam2Tracker:
                     a += cnt
             if self._arrivals_prev is not None and self._arrivals_prev[0] in self._arrival_idx:
                 self._arrivals_prev = (self._arrivals_prev[0], *self._arrival_idx[self._arrivals_prev[0]])
-            self._converge()
+            self._complete(self._converge(), n)  # the next pass fits the model at the optimum, as the batch does
             log.info("iSAM2: noise model refitted, arrival factors of %d rounds replaced", len(live))
         return passes
 
@@ -875,7 +901,7 @@ class Isam2Tracker:
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
                 "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
                 "final_huber_passes": self.final_huber_passes,
-                "final_iterations": self.final_iterations_run,
+                "final_iterations": self.final_iterations_run, "final_lm": self.final_lm,
                 "mirror_moves": self.mirror_moves, "mirror_resolves": self.mirror_resolves, **self.mirror_info,
                 **update_stats(self.update_ms),
                 "update_cpu_ms": update_stats(self.update_cpu_ms)["update_ms"],

@@ -96,8 +96,8 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     kernel and with Cauchy again (``info["huber_detour"]``), so that solves from
     different starts end in the same optimum; without odometry the within-round
     motion is first taken from the solution (the refit's pass 0, and LM), as the
-    iSAM2 finish does: a detour with each solver's own stale motion left them
-    apart (synthetic, latencies, 10 % echoes: 17.4 mm, 0.3 mm now). Then
+    iSAM2 finish does: a detour with each solver's own stale motion gave the two
+    Huber optima different models (docs/backend.md, "Three seeds per case"). Then
     (:func:`~fgslam.backend.isam2.refit_model`), without
     odometry the motion within each round is first taken from the solved track
     (constant velocity) and LM runs again; then each speaker's range sigma is
@@ -135,14 +135,24 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     info["mirror_moves"] = len(moved)
     if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
         result, final = again(graph, result)
-    detour = problem.huber_detour(final)
-    first = 0
-    if detour and not problem.has_odometry:
-        # the within-round motion from this solution first (refit pass 0), as the iSAM2 finish does
-        first = 1
+    def refit(p: int) -> bool:
+        # pass p of the model refit at the solution (without odometry pass 0 is the motion within each round
+        # from the solved track, constant velocity; then per-speaker noise from the residuals (first fit), the
+        # late-side kernel's weights); when the model changed, the graph built anew and solved again
+        nonlocal graph, result, final, t_build
+        if not refit_model(problem, final, None, p):
+            return False
         problem.velocity_offsets(final, 0, K)
+        tb = time.perf_counter()
         graph = problem.batch_graph(frame, K)
+        t_build += time.perf_counter() - tb
         result, final = again(graph, result)
+        return True
+
+    detour = problem.huber_detour(final)
+    first = int(detour and not problem.has_odometry)
+    if first:
+        refit(0)  # the within-round motion from this solution before the detour, as the iSAM2 finish does
     if detour:
         # through the Huber optimum, then back to Cauchy: with echoes in the far tails the redescending kernel
         # has a local minimum wherever an echo's weight can go either way, and which one LM ends in depends on
@@ -158,15 +168,8 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         result, final = again(graph, result)
     info["huber_detour"] = detour
     for p in range(first, refit_passes(problem)):
-        # without odometry first the motion within each round from the solved track (constant velocity); then
-        # per-speaker noise from the residuals (first fit), the late-side kernel's weights; then solve again
-        if not refit_model(problem, final, None, p):
+        if not refit(p):
             break
-        problem.velocity_offsets(final, 0, K)
-        tb = time.perf_counter()
-        graph = problem.batch_graph(frame, K)
-        t_build += time.perf_counter() - tb
-        result, final = again(graph, result)
     info["build_s"] = t_build
     return graph, result, final, info
 
