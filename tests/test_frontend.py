@@ -34,7 +34,8 @@ CLEAN_TOL_S = 1e-6
 ECHO_TOL_S = 2e-6
 #: the same with 6 speakers (30 ms chirps) and the 2 ms reflection alone (measured 1.9 us; 207 us when the
 #: later paths' separation from the first path was rounded down to one decimated sample). With the second
-#: reflection as well 24.5 us: not understood yet (docs/frontend.md, "Known limits")
+#: reflection as well 24.5 us: the look-ahead's 4 ms tail leaves it out of the fit (docs/frontend.md,
+#: "Known limits")
 ECHO6_TOL_S = 3e-6
 #: streaming vs batch
 STREAM_TOL_S = 1e-6
