@@ -14,8 +14,10 @@ class FrontendConfig:
     #: overlap-save FFT length, samples (a fast length >= 2 chirp lengths); the streaming detector does not
     #: wait for a full segment (it correlates the partial one), so this sets speed, not latency
     nfft: int = 8192
-    #: decimated baseband rate over the widest chirp band
-    oversample: float = 4.0
+    #: decimated baseband rate over the widest chirp band (the decimation D is the largest power of two
+    #: that keeps it): 3 since 13 Dec 2026 (4 before), so the 4-speaker 30 ms bank (1.96 kHz in band) is
+    #: decimated by 8, not 4: batch 190-223x -> 248-270x, the same accuracy (docs/frontend.md, "Chirp length")
+    oversample: float = 3.0
     #: matched filter weighted by (share of the bin's chirp power that is this speaker's) ** this; 0 = plain
     crosstalk_weight: float = 1.0
     #: refine the first path by a joint fit of it and its strongest later neighbours (reflections)

@@ -69,7 +69,7 @@ class MatchedFilterBank:
         power of two with ``fs_hz / D >= oversample * band``.
     """
 
-    def __init__(self, chirps: list[np.ndarray], fs_hz: float, nfft: int = 8192, oversample: float = 4.0,
+    def __init__(self, chirps: list[np.ndarray], fs_hz: float, nfft: int = 8192, oversample: float = 3.0,
                  crosstalk_power: float = 1.0):
         self.fs_hz = float(fs_hz)
         self.n_chirp = max(len(c) for c in chirps)
