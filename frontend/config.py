@@ -101,6 +101,9 @@ class FrontendConfig:
     block_size: int = 1 << 16
 
     def __post_init__(self) -> None:
+        if not self.oversample >= 1.0:
+            raise ConfigError(f"[frontend] oversample = {self.oversample!r}, expected >= 1 (the decimated "
+                              "baseband rate over the widest chirp band)")
         if not self.lookahead_s >= 0:
             raise ConfigError(f"[frontend] lookahead_s = {self.lookahead_s!r}, expected >= 0 s "
                               "(a value over ~20 ms waits for whole search windows)")

@@ -61,6 +61,8 @@ def test_scenario_file_and_flags(tmp_path):
     # TOML's nan: every float setting refuses it (lag_s = nan used to run a smoother with a NaN lag)
     (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "isam2.lag_s=nan"],
      "[isam2].lag_s = nan, expected a finite number"),
+    (["run", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "frontend.oversample=0.5"],
+     "[frontend] oversample = 0.5, expected >= 1"),
 ])
 def test_bad_input_one_line_exit_2(args, expected):
     res = run_cli(*args)

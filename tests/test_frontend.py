@@ -29,9 +29,9 @@ PERIOD_S = 0.1
 #: noise-free timing tolerance (integer and fractional delays)
 CLEAN_TOL_S = 1e-6
 #: noise-free timing tolerance with reflections 2 and 4.5 ms after the direct path, stronger than it
-#: (measured 1.2 us with 10 ms chirps, 1.4 us with 30 ms; 7.3 us with 30 ms when a later path within the
-#: first path's main lobe was fitted beside it)
-ECHO_TOL_S = 2e-6
+#: (measured 1.2 us with 10 ms chirps, 2.0 us with 30 ms (decimation 8; 1.4 us at 4); 7.3 us with 30 ms
+#: when a later path within the first path's main lobe was fitted beside it)
+ECHO_TOL_S = 3e-6
 #: the same with 6 speakers (30 ms chirps) and the 2 ms reflection alone (measured 1.9 us; 207 us when the
 #: later paths' separation from the first path was rounded down to one decimated sample). With the second
 #: reflection as well 24.5 us: the look-ahead's 4 ms tail leaves it out of the fit (docs/frontend.md,

@@ -103,7 +103,7 @@ def test_finish_completes_the_iterations_with_lm():
                                          outlier_rate=0.1, arrival_sigma_s=20e-6))
     cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": QUIET}
     batch, est = solve_batch(ds, cfg), solve_isam2(ds, cfg)
-    assert est.info["final_lm"] == 1
+    assert est.info["final_lm"] >= 1
     assert _largest_difference(batch, est) < VS_BATCH_M
 
 

@@ -164,6 +164,7 @@ def replay(path: Path, lag_s: float) -> dict:
     arr = _load_arrivals(cache, cache.name, ds.speaker_ids, True)
     chirp_s = max(len(waveform(s.chirp, ds.audio.fs_hz, ds.root)) for s in ds.speakers) / ds.audio.fs_hz
     cfg = _config(lag_s)
+    out_s = cfg["frontend"].lookahead_s + cfg["online"].block_size / 2 / ds.audio.fs_hz
     session = OnlineSession(ds, cfg, OdometryStream(ds.odometry) if ds.odometry is not None else None)
     bounds = np.searchsorted(arr.round, np.unique(arr.round))
     latency, cpu, rss = [], [], []
@@ -173,8 +174,8 @@ def replay(path: Path, lag_s: float) -> dict:
                  for m in range(a, b)]
         tracking = session.tracking
         tic, tic_cpu = time.perf_counter(), time.process_time()
-        # stream time when the round is out: the chirp + look-ahead (4 ms) + half a 512-sample block
-        session.add_round(group, float(arr.t_s[a:b].max()) + chirp_s + 0.01)
+        # stream time when the round is out: the chirp + the look-ahead + half a block
+        session.add_round(group, float(arr.t_s[a:b].max()) + chirp_s + out_s)
         if tracking:
             latency.append(1e3 * (time.perf_counter() - tic))
             cpu.append(1e3 * (time.process_time() - tic_cpu))

@@ -219,7 +219,7 @@ class Isam2Tracker:
         #: the within-round motion from the track, always counts)
         self.refit_passes = 0
         self.final_iterations_run = 0  # forced relinearisations run by :meth:`finish`
-        self.final_lm = 0  # finish: 1 when LM of every factor moved the estimate on (:meth:`_complete`)
+        self.final_lm = 0  # finish and refit passes: LM of every factor that moved the estimate (:meth:`_complete`)
         self.mirror_moves = 0  # speakers moved to the mirror side of the path (:meth:`_check_mirrors`)
         self.mirror_resolves = 0  # restarts at a batch solve of every round so far after a mirror move
         self._mirror_next_s = np.inf  # round time of the next mirror check, s
@@ -418,7 +418,8 @@ class Isam2Tracker:
     def finish(self) -> gtsam.Values:
         """Final iterations; the estimate of every round so far and of the speakers and latencies.
 
-        iSAM2 iterates to convergence (:meth:`_converge`); with echoes everything
+        iSAM2 iterates to convergence (:meth:`_converge`, completed by LM of every
+        factor where its steps stop short: :meth:`_complete`); with echoes everything
         is solved again in batch through the Huber optimum (:meth:`_huber_detour`),
         as the batch does after its first solve (without odometry after the
         within-round motion is taken from the estimate, the refit's pass 0, as
@@ -493,8 +494,8 @@ class Isam2Tracker:
         cost still falls (2d-5spk-noodo: 5.4 cm from the batch solution, its
         own factors' error 3.3 above their LM optimum). LM from there is
         damped and iterates to its convergence; at an optimum it stops after
-        a step or two (``info["final_lm"]`` = 1 when it moved the estimate by
-        more than ``CONVERGED_M``).
+        a step or two (``info["final_lm"]`` counts the calls that moved the
+        estimate by more than ``CONVERGED_M``).
         """
         cur = self.current(self.st, n, result)
         solved = self._solve_all(cur, n, "iSAM2 finish (LM)")
