@@ -89,20 +89,22 @@ def test_fixed_lag_finish_with_echoes_ends_at_the_batch_optimum():
     assert _largest_difference(batch, est) < VS_BATCH_M
 
 
-def test_no_odometry_detour_takes_the_motion_from_the_solution_first():
-    ds, _ = make_dataset(SyntheticConfig(seed=5, duration_s=30.0, odometry=False, known_speakers=3, latency_ms=0.3,
+def _no_odometry_echoes(seed: int):
+    """Batch and iSAM2 on 30 s of synthetic arrivals without odometry: latencies, 10 % echoes, 3 known speakers."""
+    ds, _ = make_dataset(SyntheticConfig(seed=seed, duration_s=30.0, odometry=False, known_speakers=3, latency_ms=0.3,
                                          outlier_rate=0.1, arrival_sigma_s=20e-6))
     cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": QUIET}
-    batch, est = solve_batch(ds, cfg), solve_isam2(ds, cfg)
+    return solve_batch(ds, cfg), solve_isam2(ds, cfg)
+
+
+def test_no_odometry_detour_takes_the_motion_from_the_solution_first():
+    batch, est = _no_odometry_echoes(5)
     assert batch.info["huber_detour"] and est.info["final_huber_passes"] == 1
     assert _largest_difference(batch, est) < VS_BATCH_M
 
 
 def test_finish_completes_the_iterations_with_lm():
-    ds, _ = make_dataset(SyntheticConfig(seed=2, duration_s=30.0, odometry=False, known_speakers=3, latency_ms=0.3,
-                                         outlier_rate=0.1, arrival_sigma_s=20e-6))
-    cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": QUIET}
-    batch, est = solve_batch(ds, cfg), solve_isam2(ds, cfg)
+    batch, est = _no_odometry_echoes(2)
     assert est.info["final_lm"] >= 1
     assert _largest_difference(batch, est) < VS_BATCH_M
 
