@@ -1100,11 +1100,11 @@ def pick_first_paths(js, env, z, bound, lo_w, hi_w, median_in, level0, dyn, cfar
             jump[a] = late < -gate_s[a]
         status[a], index[a], floor_o[a] = 1, c, floor
         snr_db[a], rel_db[a] = 10 * np.log10(pw / floor), 10 * np.log10(pw / strongest)
-        # the later paths to fit with it: none within a quarter of the main lobe's half width (rounded up:
-        # 1-4 decimated samples; 1 for the 4-speaker 30 ms bank, 2 for the 6-speaker one) after it, where an envelope maximum is the first path itself, displaced by
-        # a stronger path's side lobes (CLEAN picks c on the residual); fitted as a second path there it made
-        # the pair ill-conditioned (noise-free, 30 ms chirps: up to 10 us off with 4 speakers, 207 us with 6
-        # when the quarter was rounded down to 1 sample)
+        # the later paths to fit with it: none within a quarter of the main lobe's half width after it,
+        # rounded up (1-4 decimated samples: 1 for the 4-speaker 30 ms bank, 2 for the 6-speaker one), where an
+        # envelope maximum is the first path itself, displaced by a stronger path's side lobes (CLEAN picks c
+        # on the residual); fitted as a second path it made the pair ill-conditioned (noise-free, 30 ms chirps:
+        # up to 10 us off with 4 speakers; with 6, 207 us when the quarter was rounded down to 1 sample)
         sep = (lobe + 3) // 4
         lp = later_peaks(cand, power, c + sep, reach - sep, max_later)
         n_later[a] = lp.shape[0]

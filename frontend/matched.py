@@ -44,6 +44,7 @@ import numpy as np
 import scipy.fft
 
 from frontend import kernels
+from frontend.config import FrontendConfig
 
 #: level below the chirp spectrum's maximum that bounds its band (in-band pre-filter), dB
 BAND_LEVEL_DB = -20.0
@@ -69,7 +70,8 @@ class MatchedFilterBank:
         power of two with ``fs_hz / D >= oversample * band``.
     """
 
-    def __init__(self, chirps: list[np.ndarray], fs_hz: float, nfft: int = 8192, oversample: float = 3.0,
+    def __init__(self, chirps: list[np.ndarray], fs_hz: float, nfft: int = FrontendConfig.nfft,
+                 oversample: float = FrontendConfig.oversample,
                  crosstalk_power: float = 1.0):
         self.fs_hz = float(fs_hz)
         self.n_chirp = max(len(c) for c in chirps)

@@ -210,15 +210,16 @@ def summary(results: list[tuple[Case, dict]], seeds: list[int]) -> None:
     head = (f"{'case':<32}{'spk med':>9}{'met':>4}{'spk max':>9}{'met':>4}{'RMSE':>8}{'met':>4}{'|iS-b|':>8}{'met':>4}"
             f"{'all':>5}")
     print(head + "\n" + "-" * len(head))
-    for name in dict.fromkeys(c.name for c, _ in results):
-        case = next(c for c, _ in results if c.name == name)
-        rows = [r for c, r in results if c.name == name]
+    by_case: dict[str, tuple[Case, list[dict]]] = {}
+    for case, r in results:
+        by_case.setdefault(case.name, (case, []))[1].append(r)
+    keys = ("spk_med", "spk_max", "rmse", "diff")
+    for name, (case, rows) in by_case.items():
         limits = CASE_TARGETS[case.dimension] + (ISAM2_VS_BATCH_M,)
-        cols = [[r[k] for r in rows] for k in ("spk_med", "spk_max", "rmse", "diff")]
-        met = [sum(v <= lim for v in col) for col, lim in zip(cols, limits)]
-        every = sum(all(r[k] <= lim for k, lim in zip(("spk_med", "spk_max", "rmse", "diff"), limits)) for r in rows)
-        print(f"{case.name:<32}" + "".join(f"{max(col) * 100:>7.2f}cm{m:>4d}" for col, m in zip(cols, met))
-              + f"{every:>5d}")
+        ok = np.array([[r[k] <= lim for k, lim in zip(keys, limits)] for r in rows])  # (seeds, targets)
+        worst = [max(r[k] for r in rows) for k in keys]
+        print(f"{name:<32}" + "".join(f"{w * 100:>7.2f}cm{m:>4d}" for w, m in zip(worst, ok.sum(0)))
+              + f"{int(ok.all(1).sum()):>5d}")
 
 
 def main() -> None:

@@ -291,27 +291,28 @@ class Problem:
         return self.m_idx if n is None else self.m_idx[self.rounds.round_idx[self.m_idx] < n]
 
     def outlier_share(self, st: State, n: int | None = None, k: float = OUTLIER_SIGMAS,
-                      speaker_sigma_m: np.ndarray | None = None) -> float:
+                      speaker_sigma_m: np.ndarray | None = None, res: np.ndarray | None = None) -> float:
         """Share of the used arrivals (first ``n`` rounds) whose residual at ``st`` exceeds ``k`` times their
-        range sigma: the speaker's (``speaker_sigma_m`` (J,) m, default the model's) times the SNR factor."""
+        range sigma: the speaker's (``speaker_sigma_m`` (J,) m, default the model's) times the SNR factor.
+        ``res``: those residuals (:meth:`residuals`) when the caller has them."""
         m = self.used_arrivals(n)
         if not len(m):
             return 0.0
         spk = self.speaker_sigma_m if speaker_sigma_m is None else speaker_sigma_m
         sigma = spk[self.rounds.speaker[m]] * self.arrival_scale[m]
-        return float(np.mean(np.abs(self.residuals(st, n)) > k * sigma))
+        return float(np.mean(np.abs(self.residuals(st, n) if res is None else res) > k * sigma))
 
-    def robust_sigmas(self, st: State, n: int | None = None) -> np.ndarray:
+    def robust_sigmas(self, st: State, n: int | None = None, res: np.ndarray | None = None) -> np.ndarray:
         """Each speaker's robust scale of its residuals at ``st`` (first ``n`` rounds), (J,) m.
 
         1.4826 x the median absolute residual (in units of the arrival's SNR
         factor), between ``range_sigma_m`` and ``max_range_sigma_m``; the model's
         sigma for a speaker with fewer than ``min_speaker_arrivals`` arrivals.
         Echoes barely move it, so residuals many of these sigmas out are outliers
-        whatever the timing noise.
+        whatever the timing noise. ``res``: the residuals (:meth:`residuals`) when the caller has them.
         """
         m = self.used_arrivals(n)
-        res = np.abs(self.residuals(st, n)) / self.arrival_scale[m]
+        res = np.abs(self.residuals(st, n) if res is None else res) / self.arrival_scale[m]
         spk = self.rounds.speaker[m]
         sigma = self.speaker_sigma_m.copy()
         for j in np.nonzero(self.active)[0]:
@@ -323,8 +324,10 @@ class Problem:
     def huber_detour(self, st: State, n: int | None = None) -> bool:
         """Whether a batch solve at ``st`` should pass through the Huber optimum (``robust = "cauchy"`` and more
         than ``HUBER_DETOUR_SHARE`` of the arrivals beyond ``OUTLIER_SIGMAS`` robust sigmas: echoes)."""
-        return (self.cfg.robust == "cauchy"
-                and self.outlier_share(st, n, speaker_sigma_m=self.robust_sigmas(st, n)) > HUBER_DETOUR_SHARE)
+        if self.cfg.robust != "cauchy":
+            return False
+        res = self.residuals(st, n)
+        return self.outlier_share(st, n, speaker_sigma_m=self.robust_sigmas(st, n, res), res=res) > HUBER_DETOUR_SHARE
 
     def refit_noise(self, st: State, n: int | None = None) -> bool:
         """Per-speaker range sigmas from the residuals at ``st`` (first ``n`` rounds); True when they changed.

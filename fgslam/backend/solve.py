@@ -135,6 +135,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     info["mirror_moves"] = len(moved)
     if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
         result, final = again(graph, result)
+
     def refit(p: int) -> bool:
         # pass p of the model refit at the solution (without odometry pass 0 is the motion within each round
         # from the solved track, constant velocity; then per-speaker noise from the residuals (first fit), the
@@ -285,7 +286,7 @@ def estimate_from_state(problem: Problem, st: State, marg: dict, info: dict) -> 
         "reference_speaker": ids[problem.ref],
         "residual_rms_m": float(np.sqrt(np.mean(res ** 2))),
         "residual_median_abs_m": float(np.median(np.abs(res))),
-        "outlier_fraction": problem.outlier_share(st, k=3.0),  # 3 sigma of each arrival's own noise model
+        "outlier_fraction": problem.outlier_share(st, k=3.0, res=res),  # 3 sigma of each arrival's own model
         "clock_offset_s": float(coef[1]), "clock_drift_ppm": float(coef[0] * 1e6),
         "latency_s": {ids[j]: float(st.latency_m[j] / c) for j in np.nonzero(problem.latency_free)[0]},
     })
