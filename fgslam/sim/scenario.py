@@ -82,7 +82,7 @@ class Scenario:
             (0 <= self.known_speakers <= self.speakers, "known_speakers", f"0..{self.speakers}"),
             (len(self.band_hz) == 2 and 0 < self.band_hz[0] < self.band_hz[1] < self.fs_hz / 2, "band_hz",
              f"low < high below the Nyquist frequency {self.fs_hz / 2:g} Hz"),
-            (0 < self.chirp_s < self.period_s, "chirp_s", "a duration shorter than period_s"),
+            (0 < self.chirp_s < self.period_s, "chirp_s", "a duration above 0 and shorter than period_s"),
             (0 <= self.taper <= 1, "taper", "a fraction in 0..1"),
             (self.period_s > 0, "period_s", "a positive period in s"),
             (self.duration_s > self.first_s + self.period_s, "duration_s", "longer than first_s + period_s"),
