@@ -38,7 +38,7 @@ def _settle_cache_dir() -> None:
     overrides both). Where neither is writable (a read-only install without a
     writable home) a private folder in the temporary directory is used: this
     user's own, not writable by others (cached code is executed). Where that
-    cannot be had either, :func:`_jit` compiles without a cache.
+    cannot be had either, :func:`jit` compiles without a cache.
     """
     if numba.config.CACHE_DIR:
         return
@@ -69,13 +69,13 @@ def _writable(path: str) -> bool:
     return os.path.isdir(path) and os.access(path, os.W_OK | os.X_OK)
 
 
-def _jit(f):
+def jit(f):
     """``numba.njit`` with numpy semantics (inf/nan, no raise), cached on disk where a cache can be written."""
     try:
         return numba.njit(cache=True, nogil=True, error_model="numpy")(f)
     except RuntimeError as exc:  # "cannot cache function ...: no locator available": compile every run instead
         if not _uncached:
-            log.warning("numba cache unavailable (%s); the frontend's kernels compile on every run", exc)
+            log.warning("numba cache unavailable (%s); the compiled kernels compile on every run", exc)
         _uncached.append(f.__name__)
         return numba.njit(nogil=True, error_model="numpy")(f)
 
@@ -87,18 +87,18 @@ _settle_cache_dir()  # (read by numba when each kernel below is decorated)
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-@_jit
+@jit
 def _clip(i, hi):
     """``i`` limited to ``[0, hi]``."""
     return 0 if i < 0 else (hi if i > hi else i)
 
 
-@_jit
+@jit
 def _power(x):
     return x.real ** 2 + x.imag ** 2
 
 
-@_jit
+@jit
 def interp(x, xp, fp):
     """``np.interp(x, xp, fp)`` for one ``x`` (same arithmetic; ``xp`` increasing); ends held outside ``xp``."""
     n = xp.shape[0]
@@ -122,7 +122,7 @@ def interp(x, xp, fp):
     return y
 
 
-@_jit
+@jit
 def parabola_offset(a2, b2, c2, table_v, table_t):
     """Bias-corrected sub-sample offset of a peak from the envelope powers at it and its neighbours.
 
@@ -146,7 +146,7 @@ def parabola_offset(a2, b2, c2, table_v, table_t):
     return 0.0
 
 
-@_jit
+@jit
 def _tab_fit(tab, j, k, f):
     """Linear interpolation in ``tab[j]`` at table position ``k + f`` (``0 <= f < 1``); 0 at or past its ends."""
     if k <= -1 or k >= tab.shape[1] - 1:
@@ -154,7 +154,7 @@ def _tab_fit(tab, j, k, f):
     return tab[j, k] + f * (tab[j, k + 1] - tab[j, k])
 
 
-@_jit
+@jit
 def _tab_lag(tab, lag, half, step):
     """Template ``tab`` (n_tab,) at one fractional decimated lag (0 outside the table)."""
     x = (lag + half) * step
@@ -165,7 +165,7 @@ def _tab_lag(tab, lag, half, step):
     return tab[i] * (1 - f) + tab[i + 1] * f
 
 
-@_jit
+@jit
 def template_at(tab, lag, half, step):
     """Template table at fractional decimated lags.
 
@@ -188,7 +188,7 @@ def template_at(tab, lag, half, step):
     return out
 
 
-@_jit
+@jit
 def residual_power(env, z, tab, tau, amp, lo, hi, half, step):
     """Envelope power with some paths of one speaker removed, over the lags ``[lo, hi)``.
 
@@ -222,7 +222,7 @@ def residual_power(env, z, tab, tau, amp, lo, hi, half, step):
     return res
 
 
-@_jit
+@jit
 def _solve(a, b):
     """``a x = b`` for a small complex matrix, Gaussian elimination with partial pivoting (``a``, ``b`` destroyed).
 
@@ -257,7 +257,7 @@ def _solve(a, b):
     return x
 
 
-@_jit
+@jit
 def _select(a, k):
     """The ``k``-th smallest of ``a`` (quickselect, ``a`` reordered: ``a[:k] <= a[k] <= a[k + 1:]``)."""
     lo, hi = 0, a.shape[0] - 1
@@ -282,7 +282,7 @@ def _select(a, k):
     return a[k]
 
 
-@_jit
+@jit
 def median(x):
     """Median of a non-empty 1-D float array (as ``np.median``: the mean of the middle two of an even count)."""
     a = x.copy()
@@ -293,7 +293,7 @@ def median(x):
     return (a[:k].max() + upper) / 2
 
 
-@_jit
+@jit
 def clip_count(x, level):
     """(number of samples with ``|x| >= level``, ``max |x|``) of a non-empty block of samples."""
     n, peak = 0, 0.0
@@ -307,7 +307,7 @@ def clip_count(x, level):
 
 
 # ---------------------------------------------------------------------------------------------- filter bank
-@_jit
+@jit
 def spectrum_envelope(lag, k, w, nfft):
     """Magnitude of a sparse spectrum's inverse transform at fractional lags (a direct sum).
 
@@ -345,7 +345,7 @@ def spectrum_envelope(lag, k, w, nfft):
     return out
 
 
-@_jit
+@jit
 def band_to_baseband(spec, src, dst, h, kc, start, nfft, n_dec):
     """Each speaker's in-band bins, filtered, shifted to 0 Hz and referred to the stream origin.
 
@@ -381,7 +381,7 @@ def band_to_baseband(spec, src, dst, h, kc, start, nfft, n_dec):
     return zd.reshape(n_spk, n_dec)
 
 
-@_jit
+@jit
 def crosstalk_bound(env, leak, half_width, lo, hi):
     """Cross-talk power bound per speaker and lag: the other speakers' local envelope maximum times their leakage.
 
@@ -429,7 +429,7 @@ def crosstalk_bound(env, leak, half_width, lo, hi):
 
 
 # ---------------------------------------------------------------------------------------------- path fits
-@_jit
+@jit
 def _fit_row(z, j, tau, iterations, tab, half, step, lobe, table_v, table_t):
     """Alternating fit of one row's paths (``tau`` (P,), updated in place); returns the amplitudes (P,)."""
     n_lags = z.shape[0]
@@ -494,7 +494,7 @@ def _fit_row(z, j, tau, iterations, tab, half, step, lobe, table_v, table_t):
     return amp
 
 
-@_jit
+@jit
 def fit_paths(js, z, peaks, n_paths, start, n_start, iterations, leading_edge, tab, half, step, lobe, table_v,
               table_t):
     """Delays and complex amplitudes of a few paths per row, first path first (multi-path fit).
@@ -547,7 +547,7 @@ def fit_paths(js, z, peaks, n_paths, start, n_start, iterations, leading_edge, t
     return tau, amp
 
 
-@_jit
+@jit
 def _fit_path_set(z, j, peaks, start, iterations, leading_edge, tab, half, step, lobe, table_v, table_t, tau,
                   amp):
     """One row of :func:`fit_paths`, with its leading edge and fallback: ``tau``, ``amp`` (>= P,) set in place."""
@@ -559,7 +559,7 @@ def _fit_path_set(z, j, peaks, start, iterations, leading_edge, tab, half, step,
         tau[0] = single
 
 
-@_jit
+@jit
 def _fit_one(z, j, peaks, start, iterations, tab, half, step, lobe, table_v, table_t, tau, amp):
     """One row of :func:`fit_paths` (``z`` (L,), ``peaks`` (P,)): ``tau``, ``amp`` (>= P,) set in place.
 
@@ -580,7 +580,7 @@ def _fit_one(z, j, peaks, start, iterations, tab, half, step, lobe, table_v, tab
     return single
 
 
-@_jit
+@jit
 def cancel_cross_talk(js, z, src, tau, amp, n_paths, has_x, xtab, kc, origin, decim, nfft, half, step, lo, hi):
     """Complex correlations with the other speakers' paths leaking into them removed.
 
@@ -641,7 +641,7 @@ def cancel_cross_talk(js, z, src, tau, amp, n_paths, has_x, xtab, kc, origin, de
     return z - leak
 
 
-@_jit
+@jit
 def leading_edge_delay(z, tab, tau, amp, lobe, half, step, grid):
     """First-path delay from a single-path fit to the rising half of its main lobe.
 
@@ -694,7 +694,7 @@ def leading_edge_delay(z, tab, tau, amp, lobe, half, step, grid):
     return cand
 
 
-@_jit
+@jit
 def fit_first_paths(js, env, z, first, later, n_later, max_paths, negligible, sidelobe, xt_iterations, cross_talk,
                     reach, has_x, xtab, kc, origin, decim, nfft, leading_edge, tab, half, step, lobe,
                     table_v, table_t):
@@ -777,7 +777,7 @@ def fit_first_paths(js, env, z, first, later, n_later, max_paths, negligible, si
     return tau, amp, n_paths
 
 
-@_jit
+@jit
 def crosstalk_refit(env, src, first, cross_talk, reach, negligible):
     """Which first paths a neighbour's cross-talk could bias: worth cancelling it and fitting again.
 
@@ -819,7 +819,7 @@ def crosstalk_refit(env, src, first, cross_talk, reach, negligible):
 
 
 # ---------------------------------------------------------------------------------------------- picking
-@_jit
+@jit
 def local_maxima(env, lo, hi):
     """Indices ``i`` in ``[max(lo, 1), min(hi, len - 1))`` with ``env[i-1] <= env[i] > env[i+1]``, (K,) int64."""
     lo, hi = max(lo, 1), min(hi, env.shape[0] - 1)
@@ -832,12 +832,12 @@ def local_maxima(env, lo, hi):
     return out[:n]
 
 
-@_jit
+@jit
 def _cfar(c, cfar, expect_lo, expect_hi, expect_cfar):
     return expect_cfar if expect_lo <= c and c < expect_hi else cfar
 
 
-@_jit
+@jit
 def strongest_peak(env, bound, lo, hi, lookback, cfar, expect_lo, expect_hi, expect_cfar, rel_floor):
     """The peaks that clear the CFAR and cross-talk bounds, and the strongest of them in the window.
 
@@ -885,7 +885,7 @@ def strongest_peak(env, bound, lo, hi, lookback, cfar, expect_lo, expect_hi, exp
     return cand, power, s, earlier
 
 
-@_jit
+@jit
 def later_peaks(cand, power, at, reach, n):
     """The ``n`` strongest peaks in ``(at, at + reach]``, strongest first (ties: earlier first), (<= n,) lags."""
     idx = np.empty(cand.shape[0], dtype=np.int64)
@@ -906,7 +906,7 @@ def later_peaks(cand, power, at, reach, n):
     return out
 
 
-@_jit
+@jit
 def _side_lobe_of_stronger(rc, rp, i, sidelobe, margin):
     """Is residual peak ``i`` within a side lobe (+ margin) of a stronger, later residual peak?"""
     top = sidelobe.shape[0] - 1
@@ -917,7 +917,7 @@ def _side_lobe_of_stronger(rc, rp, i, sidelobe, margin):
     return False
 
 
-@_jit
+@jit
 def first_after_clean(env, res, bound, peaks, sidelobe, lookback, cfar, expect_lo, expect_hi, expect_cfar,
                       rel_floor, clean_margin, sidelobe_margin):
     """The earliest residual peak before the strongest that passes as a direct path (CLEAN), or -1.
@@ -962,7 +962,7 @@ def first_after_clean(env, res, bound, peaks, sidelobe, lookback, cfar, expect_l
     return -1
 
 
-@_jit
+@jit
 def first_not_side_lobe(cand, power, s, lookback, rel_floor, sidelobe, sidelobe_margin):
     """Index in ``cand`` of the earliest kept peak before the strongest that is not a later peak's side lobe.
 
@@ -985,7 +985,7 @@ def first_not_side_lobe(cand, power, s, lookback, rel_floor, sidelobe, sidelobe_
     return s
 
 
-@_jit
+@jit
 def pick_first_paths(js, env, z, bound, lo_w, hi_w, median_in, level0, dyn, cfar_tracked, cfar_untracked, pred_s,
                      gate_s, origin, dt, track_hw, expect_f, n_pre, lookback, sidelobe, rel, sidelobe_margin, clean_paths,
                      clean_margin, max_later, tab, half, step, lobe, table_v, table_t):

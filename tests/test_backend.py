@@ -7,6 +7,8 @@ Tolerances (physical units):
   with 2 us timing noise;
 - unknown (per-round independent) clock: speakers to < 2 cm with 10 us timing noise;
 - 5 % late echo outliers: speakers to < 2 cm (robust kernel);
+- no odometry, 10 % late echoes: every pose within 2 cm (measured 1.5 cm; a span of 44 rounds 0.1-7.5 m off when each
+  round's initial fit was the annealed Huber one alone);
 - no odometry, half the arrivals of two of the three known speakers 0.3-2 m late in the first 4 s: speakers and
   trajectory to < 2 cm; per-speaker noise fitted from residuals to within 30 % of the simulated sigma;
 - clock line by consensus with 35 % clustered wrong offsets: offset to < 1 mm, drift to < 0.05 mm/round;
@@ -15,7 +17,8 @@ Tolerances (physical units):
 - SNR weighting: per-arrival sigma factor equal to the amplitude ratio 10^(dB/20) (exact), solve < 2 cm;
 - LM to convergence (``converged_m`` = 1 mm; 20 % late picks, robust kernel): every pose and speaker within
   ``CONVERGED_TOL_M`` = 1.5 mm of the optimum (LM run 2000 iterations with no tolerance), where GTSAM's
-  relative-decrease test alone (1e-3) stops more than 2 mm short (measured 2.1-2.9 mm; 1-6 cm from audio).
+  relative-decrease test alone (1e-3) stops further than ``CONVERGED_M`` (1 mm) short (measured 1.5-3.5 mm with
+  the rounds started under the graph's kernel, 2.1-2.9 mm before; 1-6 cm from audio).
 """
 
 from __future__ import annotations
@@ -162,6 +165,16 @@ def test_without_odometry_from_known_speakers():
     est = solve_batch(ds, {})
     spk, traj = _errors(ds, est)
     assert spk < ROBUST_TOL_M and traj < ROBUST_TOL_M
+
+
+def test_without_odometry_echoes_do_not_start_rounds_in_another_basin():
+    # with one of four arrivals late, three can fit a wrong pose exactly; a round started there (and the rounds
+    # predicted from it) stays there under the Cauchy kernel
+    ds, _ = make_dataset(SyntheticConfig(seed=1, outlier_rate=0.1, duration_s=40.0, odometry=False, known_speakers=3))
+    est = solve_batch(ds, {})
+    tr = ds.truth.trajectory
+    truth = np.column_stack([np.interp(est.t_s, tr.t_s, tr.position_m[:, a]) for a in range(2)])
+    assert np.linalg.norm(est.position_m - truth, axis=1).max() < ROBUST_TOL_M
 
 
 # --------------------------------------------------------------------------- robustness
@@ -427,4 +440,4 @@ def test_lm_iterates_to_the_optimum_not_to_a_small_relative_decrease(seed, kw):
                    np.nanmax(np.linalg.norm(res.speakers_m - optimum.speakers_m, axis=1)))
 
     assert distance(CONVERGED_M) < CONVERGED_TOL_M
-    assert distance(None) > 2e-3
+    assert distance(None) > CONVERGED_M

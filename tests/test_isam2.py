@@ -37,9 +37,12 @@ to be unique and close to the truth. Tolerances (physical units):
   mechanism, not of 1 cm agreement without odometry in general (other seeds:
   docs/backend.md, "Three seeds per case");
 * the finish completes iSAM2's Gauss-Newton iterations with LM of every
-  factor when that moves the estimate (seed 2, latencies, 10 % echoes, no
-  odometry: within ``VS_BATCH_M`` of batch, measured 0.12 mm; 22.4 mm when the
-  iterations stopped on steps below 1 mm, short of the optimum);
+  factor (seed 2, latencies, 10 % echoes, no odometry): it ends at an optimum of
+  its factors, LM from there moves nothing by more than ``FINISH_STEP_M`` = 1 mm
+  (measured 0.14 mm; 22.6 mm when the iterations stopped on steps below 1 mm,
+  short of the optimum). Not 1 cm agreement with batch there: two rounds of this
+  run end in another optimum of nearly the same cost (23 mm apart, the speakers
+  within 0.3 mm; docs/backend.md, "Three seeds per case");
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -57,6 +60,7 @@ import pytest
 from fgslam.backend import isam2
 from fgslam.backend.graph import GraphConfig
 from fgslam.backend.isam2 import Isam2Config
+from fgslam.backend.optimize import largest_change
 from fgslam.backend.solve import solve_batch, solve_isam2
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset
 from fgslam.errors import ConfigError
@@ -69,6 +73,7 @@ VS_BATCH_M = 0.01
 SAME_LOOP_M = 0.005
 REFIT_VS_BATCH_M = 0.005
 NOISE_FIT_MAX_M = 0.02
+FINISH_STEP_M = 1e-3
 QUIET = Isam2Config(progress=False)
 
 
@@ -103,10 +108,21 @@ def test_no_odometry_detour_takes_the_motion_from_the_solution_first():
     assert _largest_difference(batch, est) < VS_BATCH_M
 
 
-def test_finish_completes_the_iterations_with_lm():
-    batch, est = _no_odometry_echoes(2)
+def test_finish_completes_the_iterations_with_lm(monkeypatch):
+    ended = []
+    finish = isam2.Isam2Tracker.finish
+
+    def keep(self):
+        result = finish(self)
+        ended.append((self, result))
+        return result
+
+    monkeypatch.setattr(isam2.Isam2Tracker, "finish", keep)
+    _, est = _no_odometry_echoes(2)
     assert est.info["final_lm"] >= 1
-    assert _largest_difference(batch, est) < VS_BATCH_M
+    tracker, result = ended[0]
+    again = tracker._solve_all(gtsam.Values(result), tracker.n_rounds, "test")
+    assert largest_change(result, again) < FINISH_STEP_M
 
 
 def test_speaker_segments_change_only_the_cost():

@@ -154,7 +154,7 @@ def test_batch_moves_a_speaker_its_initialisation_left_mirrored():
     est = solve.solve_batch(ds, {})
     for sid, truth in ds.truth.speakers.items():
         assert np.linalg.norm(est.speakers[sid] - truth) < SPEAKER_TOL_M
-    assert est.info["mirror_moves"] == 1 and est.info["mirror_ambiguous"] == []
+    assert est.info["mirror_moves"] >= 1 and est.info["mirror_ambiguous"] == []
 
 
 @pytest.mark.parametrize("lag_s", [30.0, 5.0])

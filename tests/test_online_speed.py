@@ -10,6 +10,9 @@ Tolerances (physical units):
   annealing starts later; a millimetre is below iSAM2's relinearisation threshold),
   and, in the median, within ``PREDICT_ESTIMATE_M`` = 3 cm of iSAM2's estimate of
   that round (one round's four ranges against the whole graph; measured 0.5-1.7 cm);
+* with 10 % late echoes and one known speaker, every pose as streamed stays within
+  ``LIVE_ECHO_M`` = 10 cm of the batch solution (measured 1.3 cm; 3.2 m when the
+  prediction was the annealed Huber fit alone);
 * the rounds of a :class:`GrowingProblem` fed one round at a time equal those
   built in one go, exactly.
 """
@@ -24,6 +27,7 @@ from fgslam.backend.graph import GraphConfig
 from fgslam.backend.init import InitConfig, predict_round, propagate
 from fgslam.backend.isam2 import Isam2Config
 from fgslam.backend.measurements import build_rounds
+from fgslam.backend.solve import solve_batch
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset
 from fgslam.online.session import GrowingProblem, OnlineSession, concat_rounds
 from fgslam.online.source import OdometryStream
@@ -33,6 +37,7 @@ from frontend.stream import Arrival
 READ_M = 1e-6
 PREDICT_M = 1e-3
 PREDICT_ESTIMATE_M = 0.03
+LIVE_ECHO_M = 0.10
 
 
 def _dataset(dimension: int, odometry: bool, seed: int = 3):
@@ -77,6 +82,22 @@ def test_new_pose_read_from_its_marginals_is_isam2s_estimate(dimension, odometry
         checked += 1
     assert checked > 100
 
+
+def test_streamed_poses_with_echoes_stay_near_the_batch_solution():
+    # one known speaker, 10 % of the arrivals late by 0.3-4 ms: four arrivals a round leave three that can fit a
+    # wrong pose exactly where their geometry is degenerate; the prediction must not hand iSAM2 that pose
+    ds, _ = make_dataset(SyntheticConfig(seed=4, outlier_rate=0.1, duration_s=40.0))
+    session = OnlineSession(ds, {"isam2": Isam2Config(progress=False)}, OdometryStream(ds.odometry))
+    streamed = {}
+    for group, now_s in _groups(ds):
+        tracking = session.tracking
+        pose = session.add_round(group, now_s)
+        if tracking and pose is not None:
+            streamed[len(session.problem.rounds) - 1] = pose.position_m
+    batch = solve_batch(ds, {})
+    assert len(streamed) > 200
+    err = [np.linalg.norm(p - batch.position_m[i]) for i, p in streamed.items()]
+    assert max(err) < LIVE_ECHO_M
 
 @pytest.mark.parametrize("dimension, odometry", [(2, True), (3, True), (2, False)])
 def test_one_round_prediction_is_propagates(dimension, odometry):

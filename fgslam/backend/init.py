@@ -31,6 +31,7 @@ from fgslam.backend.graph import Problem, State
 from fgslam.backend.measurements import rotation
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
+from frontend.kernels import jit
 
 log = logging.getLogger(__name__)
 
@@ -624,9 +625,17 @@ def _localize_block(problem: Problem, st: State, idx: np.ndarray, last: int) -> 
     m = lo + np.nonzero(problem.mark[lo:hi])[0]
     rot = rotation(st.yaw_rad[r.round_idx[m]], d)
     off = np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
-    x, b, _ = localize(off, r.round_idx[m] - idx[0], r.range_m[m] - st.latency_m[r.speaker[m]],
-                       st.speakers_m[r.speaker[m]], x_pred, b_pred, sig_x, sig_b, 3 * cfg.range_sigma_m,
-                       cfg.range_sigma_m)
+    q, z, s = r.round_idx[m] - idx[0], r.range_m[m] - st.latency_m[r.speaker[m]], st.speakers_m[r.speaker[m]]
+    x, b, _ = localize(off, q, z, s, x_pred, b_pred, sig_x, sig_b, 3 * cfg.range_sigma_m, cfg.range_sigma_m)
+    # each round's fit, or its prediction refined under the graph's kernel where that scores better (see
+    # predict_round: an echo among four arrivals in 2D; a span of 44 rounds started metres off without odometry)
+    kernel, c_m = _KERNELS[cfg.robust], cfg.robust_k * cfg.range_sigma_m
+    bounds = np.searchsorted(q, np.arange(len(idx) + 1))
+    for n, (a, e) in enumerate(zip(bounds[:-1], bounds[1:])):
+        if e > a:
+            u = _prefer_kernel(np.append(x[n], b[n]), off[a:e], z[a:e], s[a:e], x_pred[n], float(b_pred[n]),
+                               float(sig_x[n]), float(sig_b[n]), kernel, c_m, cfg.range_sigma_m)
+            x[n], b[n] = u[:d], u[d]
     _align_heading(problem, st, idx, last, x)
     st.position_m[idx], st.bias_m[idx] = x, b
 
@@ -636,10 +645,16 @@ def predict_round(problem: Problem, st: State, i: int) -> None:
 
     The one-round block of :func:`propagate` -- the same prediction and priors
     (:func:`_predict`) and heading (:func:`_align_heading`) -- with the round's
-    robust Gauss-Newton written for one round (:func:`_localize_one`): the online
+    robust Gauss-Newton written for one round (:func:`_predict_one`): the online
     tracker predicts every new round, and :func:`localize`'s array machinery cost
-    it more than the iSAM2 update (0.57 ms a round against 0.5 ms; this: 0.19 ms,
-    docs/online.md). Writes ``st.position_m[i]`` (d,) m, ``st.yaw_rad[i]`` rad and
+    it more than the iSAM2 update (0.57 ms a round against 0.5 ms; compiled now).
+    One more candidate: the motion prediction refined under the graph's own kernel
+    (``[graph] robust``), kept where that kernel and the priors score it better. With
+    one arrival an echo, the others can fit a wrong pose and offset exactly where
+    their geometry is degenerate (three of four in 2D), and the annealed Huber fit
+    pays 10-20 prior sigmas for that rather than the echo's linear cost; iSAM2
+    linearised there and its map ran metres off (docs/online.md, "Echoes and the
+    prediction"). Writes ``st.position_m[i]`` (d,) m, ``st.yaw_rad[i]`` rad and
     ``st.bias_m[i]`` m.
     """
     r, d, cfg = problem.rounds, problem.d, problem.cfg
@@ -650,8 +665,10 @@ def predict_round(problem: Problem, st: State, i: int) -> None:
     m = lo + np.nonzero(problem.mark[lo:hi])[0]
     j = r.speaker[m]
     off = r.sensor_offset_m[m] @ _rot(st.yaw_rad[i], d).T
-    x, b = _localize_one(off, r.range_m[m] - st.latency_m[j], st.speakers_m[j], x_pred[0], float(b_pred[0]),
-                         float(sig_x[0]), float(sig_b[0]), 3 * cfg.range_sigma_m, cfg.range_sigma_m)
+    u = _predict_one(off, r.range_m[m] - st.latency_m[j], st.speakers_m[j], x_pred[0], float(b_pred[0]),
+                     float(sig_x[0]), float(sig_b[0]), 3 * cfg.range_sigma_m, cfg.range_sigma_m,
+                     _KERNELS[cfg.robust], cfg.robust_k * cfg.range_sigma_m)
+    x, b = u[:d], float(u[d])
     _align_heading(problem, st, idx, i - 1, x[None, :])
     st.position_m[i], st.bias_m[i] = x, b
 
@@ -716,44 +733,123 @@ def _rot(yaw_rad: float, d: int) -> np.ndarray:
     return np.array([[c, -s], [s, c]]) if d == 2 else np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _localize_one(p_off_m: np.ndarray, z_m: np.ndarray, s_m: np.ndarray, x0_m: np.ndarray, b0_m: float,
-                  sigma_x_m: float, sigma_b_m: float, huber_m: float, sigma_m: float,
-                  iterations: int = 15) -> tuple[np.ndarray, float]:
-    """:func:`localize` for one round: position (d,) m and offset (m) given the speakers.
+_KERNELS = {"none": 0, "huber": 1, "cauchy": 2}  #: ``[graph] robust`` as the compiled kernels' code
 
-    The same iterations (annealed Huber scale, 0.3 m trust region, the same stop)
-    on the round's (M,) arrivals alone, but the annealing starts at the scale that
-    covers the residuals of the prediction: the wider ones before it weigh every
-    arrival alike (least squares), as that one does, and only repeated its step.
-    Three iterations instead of seven or eight; the result is that of
-    :func:`localize` within 1 um in most rounds, within 0.5 mm where an outlier
-    arrival takes another path through the robust weights.
+
+@jit
+def _predict_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, huber_m, sigma_m, kernel, c_m):
+    """One round's position and offset given the speakers, (d + 1,): x (d,) m, then b m.
+
+    Two fits of the round's (M,) arrivals (microphone offsets ``p_off_m`` (M, d),
+    ranges ``z_m`` (M,), speakers ``s_m`` (M, d)) with the prior ``x0_m`` +-
+    ``sigma_x_m``, ``b0_m`` +- ``sigma_b_m``: :func:`localize`'s for one round
+    (:func:`_fit_one`, annealed Huber of width ``huber_m``) and the prior refined
+    under the graph's kernel (``kernel``: 0 none, 1 Huber, 2 Cauchy, of width
+    ``c_m``); the one of lower cost under that kernel and the prior.
     """
-    d = len(x0_m)
-    u0 = np.append(x0_m, b0_m)
+    a = _fit_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, 1, huber_m, sigma_m, True)
+    return _prefer_kernel(a, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m)
+
+
+@jit
+def _prefer_kernel(u, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m):
+    """``u`` (d + 1,) or the prior refined under the graph's kernel, whichever costs less under that kernel and
+    the prior (arguments as :func:`_predict_one`)."""
+    k = _fit_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m, False)
+    cost_u = _round_cost(u, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m)
+    cost_k = _round_cost(k, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m)
+    return k if cost_k < cost_u else u
+
+
+@jit
+def _fit_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m, anneal, iterations=15):
+    """Robust Gauss-Newton (IRLS) of one round from its prior, 0.3 m trust region, (d + 1,).
+
+    ``anneal`` (Huber only): :func:`localize`'s iterations -- the Huber width starts
+    wide while the prediction may be far off and halves down to ``c_m`` -- but
+    starting at the width that covers the prediction's residuals: the wider ones
+    before it weigh every arrival alike (least squares), as that one does, and only
+    repeated its step. Three iterations instead of seven or eight; within 1 um of
+    :func:`localize` in most rounds, within 0.5 mm where an outlier arrival takes
+    another path through the robust weights.
+    """
+    d, n_arr = x0_m.shape[0], z_m.shape[0]
+    n = d + 1
+    u0 = np.empty(n)
+    u0[:d] = x0_m
+    u0[d] = b0_m
     u = u0.copy()
-    prior = np.append(np.full(d, 1.0 / sigma_x_m ** 2), 1.0 / sigma_b_m ** 2)
-    jac = np.ones((len(z_m), d + 1))
-    diff = x0_m + p_off_m - s_m
-    r0 = float(np.abs(np.sqrt(np.einsum("ij,ij->i", diff, diff)) + b0_m - z_m).max(initial=huber_m))
-    start = min(max(0, int(np.floor(np.log2(0.5 / r0)))), int(np.ceil(np.log2(0.5 / huber_m))))
+    prior = np.full(n, 1.0 / sigma_x_m ** 2)
+    prior[d] = 1.0 / sigma_b_m ** 2
+    start = 0
+    if anneal:
+        r0 = c_m  # the largest residual of the prediction, at least c_m
+        for m in range(n_arr):
+            r0 = max(r0, abs(_dist(u, p_off_m, s_m, m, d) + b0_m - z_m[m]))
+        start = min(max(0, int(np.floor(np.log2(0.5 / r0)))), int(np.ceil(np.log2(0.5 / c_m))))
+    jac = np.ones(n)
+    h = np.empty((n, n))
+    g = np.empty(n)
     for it in range(start, start + iterations):
-        diff = u[:d] + p_off_m - s_m
-        dist = np.maximum(np.sqrt(np.einsum("ij,ij->i", diff, diff)), 1e-6)
-        res = dist + u[d] - z_m
-        # annealed Huber scale: wide while the prediction may be far off, then down to huber_m
-        scale = max(huber_m, 0.5 * 0.5 ** it)
-        w = np.minimum(1.0, scale / np.maximum(np.abs(res), 1e-12)) / sigma_m ** 2
-        jac[:, :d] = diff / dist[:, None]
-        wj = jac * w[:, None]
-        h = jac.T @ wj
-        h[np.diag_indices(d + 1)] += prior
-        step = np.linalg.solve(h, -prior * (u - u0) - wj.T @ res)
+        scale = max(c_m, 0.5 * 0.5 ** it) if anneal else c_m
+        h[:, :] = 0.0
+        g[:] = 0.0
+        for m in range(n_arr):
+            dist = max(_dist(u, p_off_m, s_m, m, d), 1e-6)
+            for a in range(d):
+                jac[a] = (u[a] + p_off_m[m, a] - s_m[m, a]) / dist
+            res = dist + u[d] - z_m[m]
+            w = _weight(res, kernel, scale) / sigma_m ** 2
+            for a in range(n):
+                g[a] += w * jac[a] * res
+                for c in range(n):
+                    h[a, c] += w * jac[a] * jac[c]
+        for a in range(n):
+            h[a, a] += prior[a]
+        step = np.linalg.solve(h, -prior * (u - u0) - g)
         # trust region: at most 0.3 m per iteration, so a far prediction cannot jump to another basin
-        norm = float(np.sqrt(step @ step))
+        norm = np.sqrt(np.sum(step * step))
         if norm > 0.3:
             step *= 0.3 / norm
         u += step
-        if np.abs(step).max() < 1e-6 and scale == huber_m:
+        if np.abs(step).max() < 1e-6 and scale == c_m:
             break
-    return u[:d], float(u[d])
+    return u
+
+
+@jit
+def _dist(u, p_off_m, s_m, m, d):
+    """Distance from the microphone at arrival ``m`` (position ``u[:d]`` plus its offset) to its speaker, m."""
+    dist2 = 0.0
+    for a in range(d):
+        dist2 += (u[a] + p_off_m[m, a] - s_m[m, a]) ** 2
+    return np.sqrt(dist2)
+
+
+@jit
+def _weight(res, kernel, c):
+    """IRLS weight of a residual ``res`` (m) under ``kernel`` (0 none, 1 Huber, 2 Cauchy) of width ``c`` (m)."""
+    if kernel == 1:
+        return min(1.0, c / max(abs(res), 1e-12))
+    if kernel == 2:
+        return 1.0 / (1.0 + (res / c) ** 2)
+    return 1.0
+
+
+@jit
+def _round_cost(u, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c, sigma_m):
+    """Cost of one round's fit ``u`` (d + 1,): the arrivals' robust loss (GTSAM's) plus the prior's."""
+    d = x0_m.shape[0]
+    cost = 0.0
+    for m in range(z_m.shape[0]):
+        r = _dist(u, p_off_m, s_m, m, d) + u[d] - z_m[m]
+        if kernel == 1 and abs(r) > c:
+            rho = c * abs(r) - 0.5 * c * c
+        elif kernel == 2:
+            rho = 0.5 * c * c * np.log1p((r / c) ** 2)
+        else:
+            rho = 0.5 * r * r
+        cost += rho / sigma_m ** 2
+    for a in range(d):
+        cost += 0.5 * (u[a] - x0_m[a]) ** 2 / sigma_x_m ** 2
+    return cost + 0.5 * (u[d] - b0_m) ** 2 / sigma_b_m ** 2
