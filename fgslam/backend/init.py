@@ -736,6 +736,16 @@ def _rot(yaw_rad: float, d: int) -> np.ndarray:
 _KERNELS = {"none": 0, "huber": 1, "cauchy": 2}  #: ``[graph] robust`` as the compiled kernels' code
 
 
+def warm_up() -> None:
+    """Run the compiled per-round fit once (2D and 3D): numba compiles it on first use (about 8 s with a cold
+    cache, after an install or upgrade), which inside a live stream would stall the bootstrap round."""
+    for d in (2, 3):
+        s_m = np.eye(d + 1, d)
+        z_m = np.linalg.norm(s_m, axis=1)
+        u = _predict_one(np.zeros((d + 1, d)), z_m, s_m, np.zeros(d), 0.0, 0.1, 0.03, 0.009, 0.003, 2, 0.003)
+        _prefer_kernel(u, np.zeros((d + 1, d)), z_m, s_m, np.zeros(d), 0.0, 0.1, 0.03, 2, 0.003, 0.003)
+
+
 @jit
 def _predict_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, huber_m, sigma_m, kernel, c_m):
     """One round's position and offset given the speakers, (d + 1,): x (d,) m, then b m.

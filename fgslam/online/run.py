@@ -29,6 +29,7 @@ from typing import TextIO
 
 import numpy as np
 
+from fgslam.backend.init import warm_up as warm_up_backend
 from fgslam.config import sections_to_toml
 from fgslam.errors import DatasetError, FgslamError
 from fgslam.estimate import Estimate
@@ -141,6 +142,7 @@ def stream_rounds(ds: Dataset, source: Iterable[Block], fs_hz: float, session: O
     stats = stats or OnlineStats()
     det = StreamingDetector(ds, fs_hz, sections["frontend"])
     det.warm_up()  # the frontend's kernels compiled (or loaded) before the stream, not during its first rounds
+    warm_up_backend()  # and the backend's per-round fit (the bootstrap and every prediction)
     chirp_s = det.mf.n_chirp / fs_hz
     block_size = sections["online"].block_size
     expected = 0
