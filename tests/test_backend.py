@@ -17,8 +17,9 @@ Tolerances (physical units):
 - SNR weighting: per-arrival sigma factor equal to the amplitude ratio 10^(dB/20) (exact), solve < 2 cm;
 - LM to convergence (``converged_m`` = 1 mm; 20 % late picks, robust kernel): every pose and speaker within
   ``CONVERGED_TOL_M`` = 1.5 mm of the optimum (LM run 2000 iterations with no tolerance), where GTSAM's
-  relative-decrease test alone (1e-3) stops further than ``CONVERGED_M`` (1 mm) short (measured 1.5-3.5 mm with
-  the rounds started under the graph's kernel, 2.1-2.9 mm before; 1-6 cm from audio).
+  relative-decrease test alone (1e-3) stops further than that short (measured 3.5 mm on both cases; 1-6 cm from
+  audio). Seeds 3 and 5: with each round started at the better of its fit and its prediction under the graph's
+  kernel the former seed 6 starts closer (1.5 mm short instead of 2.9 mm) and no longer shows the difference.
 """
 
 from __future__ import annotations
@@ -410,7 +411,7 @@ def test_max_range_sigma_below_range_sigma_is_refused():
 
 @pytest.mark.parametrize("seed, kw", [
     (3, dict(n_speakers=6, duration_s=30.0, arrival_sigma_s=50e-6, latency_ms=0.3)),
-    (6, dict(duration_s=20.0, arrival_sigma_s=30e-6, known_speakers=2, start_prior_sigma_m=0.005)),
+    (5, dict(duration_s=20.0, arrival_sigma_s=30e-6, known_speakers=2, start_prior_sigma_m=0.005)),
 ])
 def test_lm_iterates_to_the_optimum_not_to_a_small_relative_decrease(seed, kw):
     # robust kernels make Gauss-Newton converge linearly: the relative-decrease test stops while the
@@ -440,4 +441,4 @@ def test_lm_iterates_to_the_optimum_not_to_a_small_relative_decrease(seed, kw):
                    np.nanmax(np.linalg.norm(res.speakers_m - optimum.speakers_m, axis=1)))
 
     assert distance(CONVERGED_M) < CONVERGED_TOL_M
-    assert distance(None) > CONVERGED_M
+    assert distance(None) > CONVERGED_TOL_M

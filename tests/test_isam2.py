@@ -40,9 +40,11 @@ to be unique and close to the truth. Tolerances (physical units):
   factor (seed 2, latencies, 10 % echoes, no odometry): it ends at an optimum of
   its factors, LM from there moves nothing by more than ``FINISH_STEP_M`` = 1 mm
   (measured 0.14 mm; 22.6 mm when the iterations stopped on steps below 1 mm,
-  short of the optimum). Not 1 cm agreement with batch there: two rounds of this
-  run end in another optimum of nearly the same cost (23 mm apart, the speakers
-  within 0.3 mm; docs/backend.md, "Three seeds per case");
+  short of the optimum), with the speakers within ``VS_BATCH_M`` of batch
+  (0.3 mm) and every pose within ``NO_ODOMETRY_TRUTH_M`` = 3 cm of the truth
+  (measured 1.9 cm; 20 us timing noise, no odometry). Not 1 cm agreement with
+  batch on every pose there: two rounds of this run end in another optimum of
+  nearly the same cost, 23 mm apart (docs/backend.md, "Three seeds per case");
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -74,6 +76,7 @@ SAME_LOOP_M = 0.005
 REFIT_VS_BATCH_M = 0.005
 NOISE_FIT_MAX_M = 0.02
 FINISH_STEP_M = 1e-3
+NO_ODOMETRY_TRUTH_M = 0.03
 QUIET = Isam2Config(progress=False)
 
 
@@ -99,11 +102,11 @@ def _no_odometry_echoes(seed: int):
     ds, _ = make_dataset(SyntheticConfig(seed=seed, duration_s=30.0, odometry=False, known_speakers=3, latency_ms=0.3,
                                          outlier_rate=0.1, arrival_sigma_s=20e-6))
     cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": QUIET}
-    return solve_batch(ds, cfg), solve_isam2(ds, cfg)
+    return solve_batch(ds, cfg), solve_isam2(ds, cfg), ds
 
 
 def test_no_odometry_detour_takes_the_motion_from_the_solution_first():
-    batch, est = _no_odometry_echoes(5)
+    batch, est, _ = _no_odometry_echoes(5)
     assert batch.info["huber_detour"] and est.info["final_huber_passes"] == 1
     assert _largest_difference(batch, est) < VS_BATCH_M
 
@@ -118,11 +121,16 @@ def test_finish_completes_the_iterations_with_lm(monkeypatch):
         return result
 
     monkeypatch.setattr(isam2.Isam2Tracker, "finish", keep)
-    _, est = _no_odometry_echoes(2)
+    batch, est, ds = _no_odometry_echoes(2)
     assert est.info["final_lm"] >= 1
     tracker, result = ended[0]
     again = tracker._solve_all(gtsam.Values(result), tracker.n_rounds, "test")
     assert largest_change(result, again) < FINISH_STEP_M
+    # and where it ends: the batch's map, every pose near the truth
+    assert max(np.linalg.norm(est.speakers[s] - batch.speakers[s]) for s in batch.speakers) < VS_BATCH_M
+    tr = ds.truth.trajectory
+    truth = np.column_stack([np.interp(est.t_s, tr.t_s, tr.position_m[:, a]) for a in range(2)])
+    assert np.linalg.norm(est.position_m - truth, axis=1).max() < NO_ODOMETRY_TRUTH_M
 
 
 def test_speaker_segments_change_only_the_cost():

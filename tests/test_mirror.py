@@ -8,7 +8,8 @@ S3 the least-squares solve cannot bring back from its mirror image by itself). T
   ``FLAT_TOL_M`` = 10 cm of the truth or of its mirror image (measured 6-7 cm: from a flat path heights are
   weakly determined, a speaker 0.7 m off the plane 4 m away changes its range by 0.2 mm per mm of height);
   and when the last round's update already ran a (filtered) check, the finish still checks every candidate;
-- batch on seed 6, whose initialisation leaves S3 mirrored: every speaker within ``SPEAKER_TOL_M``;
+- batch on seed 6, whose initialisation leaves S3 mirrored: S3 is moved, every speaker within
+  ``SPEAKER_TOL_M``;
 - iSAM2 (30 s and 5 s lag) bootstrapped with S3 mirrored (its batch bootstrap stays there, 15 s of path)
   has every unknown speaker within ``SPEAKER_TOL_M`` = 5 cm of the truth after the first check, 10 s later
   (without the check: metres off), and none reported ambiguous at the finish;
@@ -148,13 +149,24 @@ def test_a_flat_path_puts_undecided_speakers_on_the_configured_side(side):
             assert np.linalg.norm(est.speakers[sid] - want) < SIDE_TOL_M
 
 
-def test_batch_moves_a_speaker_its_initialisation_left_mirrored():
-    """Seed 6: the ring search puts S3 at z = 0.2 m (truth 1.78 m), the first LM keeps it there (1.6 m off)."""
+def test_batch_moves_a_speaker_its_initialisation_left_mirrored(monkeypatch):
+    """Seed 6: the ring search puts S3 at z = 0.2 m (truth 1.78 m), the first LM keeps it there (1.6 m off).
+
+    S4 is moved too since each round starts at the better of its fit and its prediction under the graph's kernel
+    (its first solution had it at z = 0.67 m, the truth is 1.14 m; it ends 4.4 cm off, as before)."""
+    moved = []
+
+    def record(*args, **kwargs):
+        out = resolve_mirrors(*args, **kwargs)
+        moved.extend(out[1])
+        return out
+
+    monkeypatch.setattr(solve, "resolve_mirrors", record)
     ds, _ = make_dataset(SyntheticConfig(seed=6, dimension=3, n_speakers=6, known_speakers=2, duration_s=40.0))
     est = solve.solve_batch(ds, {})
     for sid, truth in ds.truth.speakers.items():
         assert np.linalg.norm(est.speakers[sid] - truth) < SPEAKER_TOL_M
-    assert est.info["mirror_moves"] >= 1 and est.info["mirror_ambiguous"] == []
+    assert [s.id for s in ds.speakers].index("S3") in moved and est.info["mirror_ambiguous"] == []
 
 
 @pytest.mark.parametrize("lag_s", [30.0, 5.0])

@@ -737,13 +737,12 @@ _KERNELS = {"none": 0, "huber": 1, "cauchy": 2}  #: ``[graph] robust`` as the co
 
 
 def warm_up() -> None:
-    """Run the compiled per-round fit once (2D and 3D): numba compiles it on first use (about 8 s with a cold
+    """Run the compiled per-round fit once: numba compiles it on first use (about 8 s with a cold
     cache, after an install or upgrade), which inside a live stream would stall the bootstrap round."""
-    for d in (2, 3):
-        s_m = np.eye(d + 1, d)
-        z_m = np.linalg.norm(s_m, axis=1)
-        u = _predict_one(np.zeros((d + 1, d)), z_m, s_m, np.zeros(d), 0.0, 0.1, 0.03, 0.009, 0.003, 2, 0.003)
-        _prefer_kernel(u, np.zeros((d + 1, d)), z_m, s_m, np.zeros(d), 0.0, 0.1, 0.03, 2, 0.003, 0.003)
+    s_m = np.eye(3, 2)  # (one compiled version serves 2D and 3D: the arrays' types do not change)
+    z_m = np.linalg.norm(s_m, axis=1)
+    u = _predict_one(np.zeros((3, 2)), z_m, s_m, np.zeros(2), 0.0, 0.1, 0.03, 0.009, 0.003, 2, 0.003)
+    _prefer_kernel(u, np.zeros((3, 2)), z_m, s_m, np.zeros(2), 0.0, 0.1, 0.03, 2, 0.003, 0.003)
 
 
 @jit
@@ -753,11 +752,13 @@ def _predict_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, huber_m, s
     Two fits of the round's (M,) arrivals (microphone offsets ``p_off_m`` (M, d),
     ranges ``z_m`` (M,), speakers ``s_m`` (M, d)) with the prior ``x0_m`` +-
     ``sigma_x_m``, ``b0_m`` +- ``sigma_b_m``: :func:`localize`'s for one round
-    (:func:`_fit_one`, annealed Huber of width ``huber_m``) and the prior refined
+    (:func:`_irls_round`, annealed Huber of width ``huber_m``) and the prior refined
     under the graph's kernel (``kernel``: 0 none, 1 Huber, 2 Cauchy, of width
-    ``c_m``); the one of lower cost under that kernel and the prior.
+    ``c_m``); the one of lower cost under that kernel and the prior. Every arrival
+    has the sigma ``sigma_m`` (``range_sigma_m``, as the initial values always had),
+    not the per-speaker sigmas a noise refit gives the graph later.
     """
-    a = _fit_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, 1, huber_m, sigma_m, True)
+    a = _irls_round(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, 1, huber_m, sigma_m, True)
     return _prefer_kernel(a, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m)
 
 
@@ -765,14 +766,14 @@ def _predict_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, huber_m, s
 def _prefer_kernel(u, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m):
     """``u`` (d + 1,) or the prior refined under the graph's kernel, whichever costs less under that kernel and
     the prior (arguments as :func:`_predict_one`)."""
-    k = _fit_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m, False)
+    k = _irls_round(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m, False)
     cost_u = _round_cost(u, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m)
     cost_k = _round_cost(k, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m)
     return k if cost_k < cost_u else u
 
 
 @jit
-def _fit_one(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m, anneal, iterations=15):
+def _irls_round(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m, sigma_m, anneal, iterations=15):
     """Robust Gauss-Newton (IRLS) of one round from its prior, 0.3 m trust region, (d + 1,).
 
     ``anneal`` (Huber only): :func:`localize`'s iterations -- the Huber width starts

@@ -72,8 +72,8 @@ class Isam2Config:
     bootstrap_rounds: int = 0
     #: relinearisation thresholds (m, rad): an estimate further than this from its linearisation point is
     #: relinearised. Coarse ones (1 cm / 5 cm) left iSAM2 centimetres from the batch optimum before the
-    #: finish was completed by LM; 2 mm instead of 1 mm costs nothing there and 40 % of the online update
-    #: (docs/backend.md, "iSAM2")
+    #: finish was completed by LM; 2 mm instead of 1 mm changes nothing there and saves a third of the mean
+    #: online update (docs/backend.md, "iSAM2")
     relinearize_threshold: float = 0.002
     relinearize_threshold_rad: float = 0.005
     relinearize_threshold_global: float = 0.002
