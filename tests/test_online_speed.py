@@ -13,6 +13,11 @@ Tolerances (physical units):
 * with 10 % late echoes and one known speaker, every pose as streamed stays within
   ``LIVE_ECHO_M`` = 10 cm of the batch solution (measured 1.3 cm; 3.2 m when the
   prediction was the annealed Huber fit alone);
+* on another seed of that run, where the map moves on by centimetres after the
+  first rounds left the 30 s window, the poses as streamed stay within
+  ``LIVE_STALE_M`` = 5 cm of the batch solution in the median (measured 2.1 cm,
+  0.18 m max; 14 cm median, 0.88 m max without the re-solve when a speaker is
+  more than 1 cm from its fixed linearisation point);
 * the rounds of a :class:`GrowingProblem` fed one round at a time equal those
   built in one go, exactly.
 """
@@ -38,6 +43,7 @@ READ_M = 1e-6
 PREDICT_M = 1e-3
 PREDICT_ESTIMATE_M = 0.03
 LIVE_ECHO_M = 0.10
+LIVE_STALE_M = 0.05
 
 
 def _dataset(dimension: int, odometry: bool, seed: int = 3):
@@ -83,10 +89,10 @@ def test_new_pose_read_from_its_marginals_is_isam2s_estimate(dimension, odometry
     assert checked > 100
 
 
-def test_streamed_poses_with_echoes_stay_near_the_batch_solution():
-    # one known speaker, 10 % of the arrivals late by 0.3-4 ms: four arrivals a round leave three that can fit a
-    # wrong pose exactly where their geometry is degenerate; the prediction must not hand iSAM2 that pose
-    ds, _ = make_dataset(SyntheticConfig(seed=4, outlier_rate=0.1, duration_s=40.0))
+def _streamed_vs_batch(seed: int):
+    """Distance of every pose as streamed from the batch solution (m), and the tracker: one known speaker, 10 %
+    of the arrivals late by 0.3-4 ms, 40 s, odometry."""
+    ds, _ = make_dataset(SyntheticConfig(seed=seed, outlier_rate=0.1, duration_s=40.0))
     session = OnlineSession(ds, {"isam2": Isam2Config(progress=False)}, OdometryStream(ds.odometry))
     streamed = {}
     for group, now_s in _groups(ds):
@@ -96,8 +102,21 @@ def test_streamed_poses_with_echoes_stay_near_the_batch_solution():
             streamed[len(session.problem.rounds) - 1] = pose.position_m
     batch = solve_batch(ds, {})
     assert len(streamed) > 200
-    err = [np.linalg.norm(p - batch.position_m[i]) for i, p in streamed.items()]
-    assert max(err) < LIVE_ECHO_M
+    return np.array([np.linalg.norm(p - batch.position_m[i]) for i, p in streamed.items()]), session.tracker
+
+
+def test_streamed_poses_with_echoes_stay_near_the_batch_solution():
+    # four arrivals a round leave three that can fit a wrong pose exactly where their geometry is degenerate;
+    # the prediction must not hand iSAM2 that pose
+    err, _ = _streamed_vs_batch(4)
+    assert err.max() < LIVE_ECHO_M
+
+
+def test_streamed_poses_stay_near_the_batch_solution_after_rounds_leave_the_window():
+    # the speakers' linearisation point is fixed once rounds are marginalised; the map moving on from it
+    err, tracker = _streamed_vs_batch(3)
+    assert tracker.tracking_resolves >= 1
+    assert np.median(err) < LIVE_STALE_M
 
 @pytest.mark.parametrize("dimension, odometry", [(2, True), (3, True), (2, False)])
 def test_one_round_prediction_is_propagates(dimension, odometry):

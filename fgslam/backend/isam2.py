@@ -49,6 +49,9 @@ log = logging.getLogger(__name__)
 MIN_LAG_PERIODS = 3
 #: fixed lag: at finish, a speaker further than this from its (fixed) linearisation point is re-solved in batch
 STALE_LINEARIZATION_M = 0.01
+#: fixed lag, while tracking: the check for a speaker far from its fixed linearisation point runs every this many
+#: rounds (a speaker's estimate and the smoother's linearisation point read each time)
+STALE_CHECK_ROUNDS = 25
 #: the batch solves (and the tracker's re-solves) iterate until the estimated distance to the optimum is below
 #: this, and the tracker's final iterations until they move no coordinate by more than this, m (or rad): GTSAM's
 #: relative-decrease test alone stopped 1-6 cm short (:func:`fgslam.backend.optimize.levenberg_marquardt`)
@@ -215,6 +218,9 @@ class Isam2Tracker:
         self.predict_ms: list[float] = []
         self.rebootstraps = 0
         self.final_resolves = 0  # fixed lag: batch re-solves at finish (:meth:`_relinearize_stale`)
+        self.tracking_resolves = 0  # fixed lag: the same while tracking (:meth:`add_round`)
+        #: fixed lag: the smoother whose speakers' fixed linearisation points are cached, and those points
+        self._fixed_at: tuple = (None, {})
         self.final_huber_passes = 0  # finish: batch re-solves through the Huber optimum (:meth:`_huber_detour`)
         #: model refits at finish that changed the model (:meth:`refit_noise`; without odometry the first,
         #: the within-round motion from the track, always counts)
@@ -331,6 +337,12 @@ class Isam2Tracker:
         else:
             self._read_new(st, i, v)
         self.st = st
+        if self.lag_s > 0 and (i - self.bootstrap_rounds) % STALE_CHECK_ROUNDS == 0 and self._relinearize_stale(i + 1):
+            # once rounds have left the window iSAM2 keeps the speakers where they were linearised (the marginal
+            # factor holds them), so every later arrival is linearised, and its robust weight computed, at that
+            # point: a map that moves on from it by centimetres (one known speaker, echoes) ran off by metres
+            self.tracking_resolves += 1
+            self.read_round(self.st, i)
         if problem.rounds.t_s[i] >= self._mirror_next_s:
             self._check_mirrors(i + 1)
 
@@ -443,7 +455,7 @@ class Isam2Tracker:
         # the noise refit starts from the optimum, and again after it, so that the smoother ends linearised
         # near the optimum; iSAM2's own iterations before the refit too: the batch fits the model at its
         # solution, and the 3D hall's estimate was 21 cm from it after the last update (full iSAM2)
-        self._relinearize_stale(n)
+        self.final_resolves += self._relinearize_stale(n)
         self._converge()
         # the gate decided once, here, as the batch decides it at its first solution
         detour = self._detour_due(n)
@@ -453,7 +465,7 @@ class Isam2Tracker:
         if detour:
             self._huber_detour(n)
         self.refit_passes += self.refit_noise(range(first, refit_passes(self.problem)))
-        self._relinearize_stale(n)
+        self.final_resolves += self._relinearize_stale(n)
         result = self._complete(self._converge(), n)
         if self.lag_s > 0:
             return self.current(self.st, n, result)
@@ -676,14 +688,15 @@ class Isam2Tracker:
         if self._arrivals_prev is not None and self._arrivals_prev[0] in self._arrival_idx:
             self._arrivals_prev = (self._arrivals_prev[0], *self._arrival_idx[self._arrivals_prev[0]])
 
-    def _relinearize_stale(self, n: int) -> None:
-        """Fixed lag: a batch re-solve (:meth:`_resolve_all`) when a speaker is far from its linearisation point."""
+    def _relinearize_stale(self, n: int) -> bool:
+        """Fixed lag: a batch re-solve (:meth:`_resolve_all`) when a speaker is far from its linearisation point;
+        whether it ran."""
         stale = self.stale_linearization_m()
-        if stale > STALE_LINEARIZATION_M:
-            log.info("iSAM2: a speaker is %.1f cm from its fixed linearisation point; re-solving in batch",
-                     100 * stale)
-            self.final_resolves += 1
-            self._resolve_all(self.current(self.st, n), n)
+        if stale <= STALE_LINEARIZATION_M:
+            return False
+        log.info("iSAM2: a speaker is %.1f cm from its fixed linearisation point; re-solving in batch", 100 * stale)
+        self._resolve_all(self.current(self.st, n), n)
+        return True
 
     def stale_linearization_m(self) -> float:
         """Fixed lag: the largest distance of a speaker's estimate from its fixed linearisation point, m.
@@ -697,13 +710,14 @@ class Isam2Tracker:
         """
         if self.lag_s <= 0:
             return 0.0
-        lin = self.isam.getLinearizationPoint()
-        if lin.exists(X(0)):  # nothing marginalised yet: iSAM2 relinearises every variable as usual
-            return 0.0
-        est = self.isam.calculateEstimate()
-        get = (lambda v, k: v.atPoint2(k)) if self.problem.d == 2 else (lambda v, k: v.atPoint3(k))
-        return max((float(np.linalg.norm(np.asarray(get(est, key)) - np.asarray(get(lin, key))))
-                    for key, _ in self._globals() if chr(gtsam.Symbol(key).chr()) == "l" and lin.exists(key)),
+        if self._fixed_at[0] is not self.isam:  # the points are read once per smoother, once they are fixed
+            lin = self.isam.getLinearizationPoint()
+            if lin.exists(X(0)):  # nothing marginalised yet: iSAM2 relinearises every variable as usual
+                return 0.0
+            get = lin.atPoint2 if self.problem.d == 2 else lin.atPoint3
+            self._fixed_at = (self.isam, {j: np.asarray(get(key)) for key, j in self._globals()
+                                          if chr(gtsam.Symbol(key).chr()) == "l" and lin.exists(key)})
+        return max((float(np.linalg.norm(self.speaker(j) - point)) for j, point in self._fixed_at[1].items()),
                    default=0.0)
 
     # ------------------------------------------------------------------ speaker segments
@@ -902,6 +916,7 @@ class Isam2Tracker:
                 "speaker_segments": self.segment + 1,
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
                 "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
+                "tracking_resolves": self.tracking_resolves,
                 "final_huber_passes": self.final_huber_passes,
                 "final_iterations": self.final_iterations_run, "final_lm": self.final_lm,
                 "mirror_moves": self.mirror_moves, "mirror_resolves": self.mirror_resolves, **self.mirror_info,
