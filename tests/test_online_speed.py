@@ -15,9 +15,10 @@ Tolerances (physical units):
   prediction was the annealed Huber fit alone);
 * on another seed of that run, where the map moves on by centimetres after the
   first rounds left the 30 s window, the poses as streamed stay within
-  ``LIVE_STALE_M`` = 5 cm of the batch solution in the median (measured 2.1 cm,
-  0.18 m max; 14 cm median, 0.88 m max without the re-solve when a speaker is
-  more than 1 cm from its fixed linearisation point);
+  ``LIVE_STALE_M`` = 5 cm of the batch solution in the median and
+  ``LIVE_STALE_MAX_M`` = 50 cm at most (measured 2.2 cm and 0.32 m; 14 cm and
+  0.88 m without the re-solve when a speaker is more than 1 cm from its fixed
+  linearisation point);
 * the rounds of a :class:`GrowingProblem` fed one round at a time equal those
   built in one go, exactly.
 """
@@ -44,6 +45,7 @@ PREDICT_M = 1e-3
 PREDICT_ESTIMATE_M = 0.03
 LIVE_ECHO_M = 0.10
 LIVE_STALE_M = 0.05
+LIVE_STALE_MAX_M = 0.50
 
 
 def _dataset(dimension: int, odometry: bool, seed: int = 3):
@@ -116,7 +118,7 @@ def test_streamed_poses_stay_near_the_batch_solution_after_rounds_leave_the_wind
     # the speakers' linearisation point is fixed once rounds are marginalised; the map moving on from it
     err, tracker = _streamed_vs_batch(3)
     assert tracker.tracking_resolves >= 1
-    assert np.median(err) < LIVE_STALE_M
+    assert np.median(err) < LIVE_STALE_M and err.max() < LIVE_STALE_MAX_M
 
 @pytest.mark.parametrize("dimension, odometry", [(2, True), (3, True), (2, False)])
 def test_one_round_prediction_is_propagates(dimension, odometry):

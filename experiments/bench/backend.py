@@ -155,8 +155,10 @@ def run_case(case: Case, duration_s: float, truth_arrivals: bool = False, lag_s:
             "rmse": mb["trajectory"]["rmse_m"], "rmse_al": mb["trajectory_aligned"]["rmse_m"],
             "i_spk_max": mi["speaker_error"]["max_m"], "i_rmse": mi["trajectory"]["rmse_m"],
             "batch_s": t_batch, "upd": isam.info["update_ms"], "diff": diff,
-            # batch solves inside iSAM2: re-solves at finish (fixed lag) and re-bootstraps after a failed update
-            "resolves": isam.info["final_resolves"], "rebootstraps": isam.info["rebootstraps"],
+            # batch solves inside iSAM2: re-solves while tracking and at finish (fixed lag) and re-bootstraps after a
+            # failed update
+            "resolves": isam.info["final_resolves"] + isam.info["tracking_resolves"],
+            "rebootstraps": isam.info["rebootstraps"],
             "mirror": isam.info["mirror_resolves"]}
 
 

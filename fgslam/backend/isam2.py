@@ -50,7 +50,8 @@ MIN_LAG_PERIODS = 3
 #: fixed lag: at finish, a speaker further than this from its (fixed) linearisation point is re-solved in batch
 STALE_LINEARIZATION_M = 0.01
 #: fixed lag, while tracking: the check for a speaker far from its fixed linearisation point runs every this many
-#: rounds (a speaker's estimate and the smoother's linearisation point read each time)
+#: rounds (the speakers' estimates and the smoother's linearisation point read each time), twice as many after
+#: each re-solve it started
 STALE_CHECK_ROUNDS = 25
 #: the batch solves (and the tracker's re-solves) iterate until the estimated distance to the optimum is below
 #: this, and the tracker's final iterations until they move no coordinate by more than this, m (or rad): GTSAM's
@@ -219,8 +220,8 @@ class Isam2Tracker:
         self.rebootstraps = 0
         self.final_resolves = 0  # fixed lag: batch re-solves at finish (:meth:`_relinearize_stale`)
         self.tracking_resolves = 0  # fixed lag: the same while tracking (:meth:`add_round`)
-        #: fixed lag: the smoother whose speakers' fixed linearisation points are cached, and those points
-        self._fixed_at: tuple = (None, {})
+        #: fixed lag, while tracking: the round of the next stale-linearisation check, and the rounds between checks
+        self._stale_next, self._stale_every = 0, STALE_CHECK_ROUNDS
         self.final_huber_passes = 0  # finish: batch re-solves through the Huber optimum (:meth:`_huber_detour`)
         #: model refits at finish that changed the model (:meth:`refit_noise`; without odometry the first,
         #: the within-round motion from the track, always counts)
@@ -277,7 +278,11 @@ class Isam2Tracker:
                 pos.append(k)
 
     def add_round(self, i: int) -> None:
-        """Predict round ``i`` (the next one) from the latest estimate, add it with one update, read it."""
+        """Predict round ``i`` (the next one) from the latest estimate, add it with one update, read it.
+
+        Fixed lag: every ``STALE_CHECK_ROUNDS`` rounds (doubling after each re-solve) a speaker far from its fixed
+        linearisation point has everything solved again in batch (:meth:`_relinearize_stale`).
+        """
         problem = self.problem
         tp = time.perf_counter()
         # predict round i from the latest estimate (odometry or constant velocity, then local multilateration)
@@ -337,12 +342,15 @@ class Isam2Tracker:
         else:
             self._read_new(st, i, v)
         self.st = st
-        if self.lag_s > 0 and (i - self.bootstrap_rounds) % STALE_CHECK_ROUNDS == 0 and self._relinearize_stale(i + 1):
+        if self.lag_s > 0 and i >= self._stale_next:
             # once rounds have left the window iSAM2 keeps the speakers where they were linearised (the marginal
             # factor holds them), so every later arrival is linearised, and its robust weight computed, at that
             # point: a map that moves on from it by centimetres (one known speaker, echoes) ran off by metres
-            self.tracking_resolves += 1
-            self.read_round(self.st, i)
+            if self._relinearize_stale(i + 1):
+                self.tracking_resolves += 1
+                self._stale_every *= 2  # each re-solve solves every round so far: fewer while the map still moves
+                self.read_round(self.st, i)
+            self._stale_next = i + self._stale_every
         if problem.rounds.t_s[i] >= self._mirror_next_s:
             self._check_mirrors(i + 1)
 
@@ -710,15 +718,13 @@ class Isam2Tracker:
         """
         if self.lag_s <= 0:
             return 0.0
-        if self._fixed_at[0] is not self.isam:  # the points are read once per smoother, once they are fixed
-            lin = self.isam.getLinearizationPoint()
-            if lin.exists(X(0)):  # nothing marginalised yet: iSAM2 relinearises every variable as usual
-                return 0.0
-            get = lin.atPoint2 if self.problem.d == 2 else lin.atPoint3
-            self._fixed_at = (self.isam, {j: np.asarray(get(key)) for key, j in self._globals()
-                                          if chr(gtsam.Symbol(key).chr()) == "l" and lin.exists(key)})
-        return max((float(np.linalg.norm(self.speaker(j) - point)) for j, point in self._fixed_at[1].items()),
-                   default=0.0)
+        lin = self.isam.getLinearizationPoint()
+        if lin.exists(X(0)):  # nothing marginalised yet: iSAM2 relinearises every variable as usual
+            return 0.0
+        # (a speaker first heard after the first chunk left is fixed only at a later marginalisation: read each time)
+        get = lin.atPoint2 if self.problem.d == 2 else lin.atPoint3
+        return max((float(np.linalg.norm(self.speaker(j) - np.asarray(get(key)))) for key, j in self._globals()
+                    if chr(gtsam.Symbol(key).chr()) == "l" and lin.exists(key)), default=0.0)
 
     # ------------------------------------------------------------------ speaker segments
     def _globals(self) -> list[tuple[int, int]]:
