@@ -53,6 +53,10 @@ STALE_LINEARIZATION_M = 0.01
 #: rounds (the speakers' estimates and the smoother's linearisation point read each time), twice as many after
 #: each re-solve it started
 STALE_CHECK_ROUNDS = 25
+#: fixed lag, while tracking: the re-solve comes at this distance of a speaker from its fixed linearisation point, m
+#: (coarser than the finish's: each one is a batch solve of every round so far, 4.7 s after 9 minutes, and a
+#: centimetre is harmless where the map has settled; the maps that ran off moved 5 -> 17 -> 46 cm in 5 rounds)
+STALE_TRACKING_M = 0.03
 #: the batch solves (and the tracker's re-solves) iterate until the estimated distance to the optimum is below
 #: this, and the tracker's final iterations until they move no coordinate by more than this, m (or rad): GTSAM's
 #: relative-decrease test alone stopped 1-6 cm short (:func:`fgslam.backend.optimize.levenberg_marquardt`)
@@ -346,7 +350,7 @@ class Isam2Tracker:
             # once rounds have left the window iSAM2 keeps the speakers where they were linearised (the marginal
             # factor holds them), so every later arrival is linearised, and its robust weight computed, at that
             # point: a map that moves on from it by centimetres (one known speaker, echoes) ran off by metres
-            if self._relinearize_stale(i + 1):
+            if self._relinearize_stale(i + 1, STALE_TRACKING_M):
                 self.tracking_resolves += 1
                 self._stale_every *= 2  # each re-solve solves every round so far: fewer while the map still moves
                 self.read_round(self.st, i)
@@ -696,11 +700,11 @@ class Isam2Tracker:
         if self._arrivals_prev is not None and self._arrivals_prev[0] in self._arrival_idx:
             self._arrivals_prev = (self._arrivals_prev[0], *self._arrival_idx[self._arrivals_prev[0]])
 
-    def _relinearize_stale(self, n: int) -> bool:
-        """Fixed lag: a batch re-solve (:meth:`_resolve_all`) when a speaker is far from its linearisation point;
-        whether it ran."""
+    def _relinearize_stale(self, n: int, tol_m: float = STALE_LINEARIZATION_M) -> bool:
+        """Fixed lag: a batch re-solve (:meth:`_resolve_all`) when a speaker is further than ``tol_m`` from its
+        linearisation point; whether it ran."""
         stale = self.stale_linearization_m()
-        if stale <= STALE_LINEARIZATION_M:
+        if stale <= tol_m:
             return False
         log.info("iSAM2: a speaker is %.1f cm from its fixed linearisation point; re-solving in batch", 100 * stale)
         self._resolve_all(self.current(self.st, n), n)
