@@ -56,11 +56,13 @@ def test_scenario_file_and_flags(tmp_path):
     (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "online.block_size=0"],
      "[online] block_size = 0, expected at least 64"),
     # refused before the stream opens (it used to come at the bootstrap, after a screenful of progress)
-    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "isam2.lag_s=0.1"],
-     "[isam2] lag_s = 0.1, expected 0 (full iSAM2) or at least 3 emission periods"),
+    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "online.lag_s=0.1"],
+     "[online] lag_s = 0.1, expected 0 (full iSAM2) or at least 3 emission periods"),
+    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "online.lag_s=-1"],
+     "[online] lag_s = -1.0, expected 0 (full iSAM2) or a lag in seconds"),
     # TOML's nan: every float setting refuses it (lag_s = nan used to run a smoother with a NaN lag)
-    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "isam2.lag_s=nan"],
-     "[isam2].lag_s = nan, expected a finite number"),
+    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "online.lag_s=nan"],
+     "[online].lag_s = nan, expected a finite number"),
     (["run", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "frontend.oversample=0.5"],
      "[frontend] oversample = 0.5, expected >= 1"),
 ])

@@ -101,7 +101,7 @@ def test_online_equals_batch_on_the_same_arrivals(room, full_run):
 
 
 def test_fixed_lag_smoother_marginalises_and_ends_at_the_batch_solution(room, tmp_path):
-    metrics = run_online(room, tmp_path, {"isam2": {"lag_s": 10.0}}, speed=None)
+    metrics = run_online(room, tmp_path, {"online": {"lag_s": 10.0}}, speed=None)
     info = metrics["info"]
     assert info["backend"] == "online-fixed-lag" and info["marginalised_rounds"] > 150
     assert info["final_polish"]["moved_max_m"] < LAG_ALONE_M

@@ -11,14 +11,15 @@ Tolerances (physical units):
   and, in the median, within ``PREDICT_ESTIMATE_M`` = 3 cm of iSAM2's estimate of
   that round (one round's four ranges against the whole graph; measured 0.5-1.7 cm);
 * with 10 % late echoes and one known speaker, every pose as streamed stays within
-  ``LIVE_ECHO_M`` = 10 cm of the batch solution (measured 1.3 cm; 3.2 m when the
-  prediction was the annealed Huber fit alone);
-* on another seed of that run, where the map moves on by centimetres after the
-  first rounds left the 30 s window, the poses as streamed stay within
-  ``LIVE_STALE_M`` = 5 cm of the batch solution in the median and
-  ``LIVE_STALE_MAX_M`` = 50 cm at most (measured 2.2 cm and 0.32 m; 14 cm and
-  0.88 m without the re-solve when a speaker is more than 1 cm from its fixed
-  linearisation point);
+  ``LIVE_ECHO_M`` = 10 cm of the batch solution (measured 4.2 cm at the default
+  15 s lag, 2.5 cm at 30 s; 3.2 m at 30 s when the prediction was the annealed
+  Huber fit alone);
+* on another seed of that run at a 30 s lag, where the map moves on by
+  centimetres after the first rounds left the window, the poses as streamed stay
+  within ``LIVE_STALE_M`` = 5 cm of the batch solution in the median and
+  ``LIVE_STALE_MAX_M`` = 50 cm at most (measured 1.9 cm and 0.24 m; 14 cm and
+  0.88 m without the re-solve when a speaker is more than 3 cm from its fixed
+  linearisation point; at the default 15 s lag 3.0 cm and 0.49 m);
 * the rounds of a :class:`GrowingProblem` fed one round at a time equal those
   built in one go, exactly.
 """
@@ -35,7 +36,7 @@ from fgslam.backend.isam2 import Isam2Config
 from fgslam.backend.measurements import build_rounds
 from fgslam.backend.solve import solve_batch
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset
-from fgslam.online.session import GrowingProblem, OnlineSession, concat_rounds
+from fgslam.online.session import GrowingProblem, OnlineConfig, OnlineSession, concat_rounds
 from fgslam.online.source import OdometryStream
 from fgslam.tools.dataset import Arrivals, replace
 from frontend.stream import Arrival
@@ -64,7 +65,7 @@ def _groups(ds):
 
 def _session(ds, lag_s: float = 30.0):
     sections = {"graph": GraphConfig(), "init": InitConfig(window_rounds=60),
-                "isam2": Isam2Config(lag_s=lag_s, progress=False)}
+                "isam2": Isam2Config(progress=False), "online": OnlineConfig(lag_s=lag_s)}
     return OnlineSession(ds, sections, OdometryStream(ds.odometry) if ds.odometry is not None else None)
 
 
@@ -91,11 +92,12 @@ def test_new_pose_read_from_its_marginals_is_isam2s_estimate(dimension, odometry
     assert checked > 100
 
 
-def _streamed_vs_batch(seed: int):
+def _streamed_vs_batch(seed: int, lag_s: float = OnlineConfig.lag_s):
     """Distance of every pose as streamed from the batch solution (m), and the tracker: one known speaker, 10 %
     of the arrivals late by 0.3-4 ms, 40 s, odometry."""
     ds, _ = make_dataset(SyntheticConfig(seed=seed, outlier_rate=0.1, duration_s=40.0))
-    session = OnlineSession(ds, {"isam2": Isam2Config(progress=False)}, OdometryStream(ds.odometry))
+    session = OnlineSession(ds, {"isam2": Isam2Config(progress=False), "online": OnlineConfig(lag_s=lag_s)},
+                            OdometryStream(ds.odometry))
     streamed = {}
     for group, now_s in _groups(ds):
         tracking = session.tracking
@@ -115,8 +117,9 @@ def test_streamed_poses_with_echoes_stay_near_the_batch_solution():
 
 
 def test_streamed_poses_stay_near_the_batch_solution_after_rounds_leave_the_window():
-    # the speakers' linearisation point is fixed once rounds are marginalised; the map moving on from it
-    err, tracker = _streamed_vs_batch(3)
+    # the speakers' linearisation point is fixed once rounds are marginalised; the map moving on from it (the
+    # scenario measured at a 30 s lag)
+    err, tracker = _streamed_vs_batch(3, lag_s=30.0)
     assert tracker.tracking_resolves >= 1
     assert np.median(err) < LIVE_STALE_M and err.max() < LIVE_STALE_MAX_M
 

@@ -21,7 +21,7 @@ on seeds 1 / 2 / 3); the summary table gives the worst seed per figure.
 
 Scaling: synthetic arrivals (``fgslam.backend.synthetic``, 4 speakers, 0.1 s
 rounds) at 1k / 5k / 10k rounds: batch solve time (initialisation, graph
-building, LM, whole call), and for full iSAM2 and the 30 s fixed-lag smoother
+building, LM, whole call), and for full iSAM2 and the fixed-lag smoother (the default ``[isam2] lag_s``, 15 s)
 the update median / p95 / max, the median update time of the first and the
 last 1000 updates (the per-update cost must not grow), and the largest
 iSAM2-vs-batch distance over every pose and speaker.
@@ -57,6 +57,7 @@ from fgslam.tools.results import compute_metrics  # noqa: E402
 
 #: one folder per chirp-bank design, so a changed design is simulated anew
 CACHE = Path("/tmp/fgslam-bench-cache") / f"bank-{bank_digest()}"
+LAG_S = Isam2Config().lag_s  #: the fixed-lag smoother of the cases and the scaling run: the default
 #: the cases' targets per dimension (speaker error median, max, trajectory RMSE, m) and iSAM2 vs batch, m
 CASE_TARGETS = {2: (0.02, 0.05, 0.03), 3: (0.05, 0.10, 0.05)}
 ISAM2_VS_BATCH_M = 0.01
@@ -137,7 +138,7 @@ def worst_share_off(ds, limit_m: float = 0.1) -> float:
                for j in np.unique(ds.arrivals.speaker))
 
 
-def run_case(case: Case, duration_s: float, truth_arrivals: bool = False, lag_s: float = 30.0) -> dict:
+def run_case(case: Case, duration_s: float, truth_arrivals: bool = False, lag_s: float = LAG_S) -> dict:
     ds, t_fe = dataset(case, duration_s)
     fe_off = 0.0 if truth_arrivals else worst_share_off(ds)
     if truth_arrivals:  # diagnostic only: the backend on exact arrivals isolates it from the frontend
@@ -163,7 +164,7 @@ def run_case(case: Case, duration_s: float, truth_arrivals: bool = False, lag_s:
 
 
 #: iSAM2 modes of the scaling run: label -> [isam2] settings
-SCALING_MODES = {"lag 30 s": {"lag_s": 30.0}, "full": {"lag_s": 0.0}}
+SCALING_MODES = {f"lag {LAG_S:g} s": {"lag_s": LAG_S}, "full": {"lag_s": 0.0}}
 
 
 def scaling(n_rounds: int) -> list[dict]:
@@ -230,8 +231,9 @@ def main() -> None:
     ap.add_argument("--duration-s", type=float, default=30.0, help="simulated recording length (default 30 s)")
     ap.add_argument("--no-scaling", action="store_true", help="skip the 1k/5k/10k scaling run")
     ap.add_argument("--no-cases", action="store_true", help="only the scaling run")
-    ap.add_argument("--isam2-lag-s", type=float, default=30.0,
-                    help="[isam2] lag_s of the cases' iSAM2 runs (default 30; 0 = full iSAM2)")
+    ap.add_argument("--isam2-lag-s", type=float, default=LAG_S,
+                    help=f"[isam2] lag_s of the cases' iSAM2 runs (default {LAG_S:g}, the configuration's; "
+                         "0 = full iSAM2)")
     ap.add_argument("--seeds", type=_seeds, default=None,
                     help="comma-separated simulation seeds, each case run on each (default 1,2,3; --quick: 1)")
     ap.add_argument("--truth-arrivals", action="store_true",

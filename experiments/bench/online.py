@@ -13,14 +13,14 @@ the round: the frontend's look-ahead ``[frontend] lookahead_s`` plus the wait fo
 the block to fill) + processing (wall time from handing that block to the
 frontend until the pose is out: frontend work on it + iSAM2 update; the
 estimator's share alone is listed too). Blocks of ``--block-size`` samples
-(default 512, a sound card's size; ``[online] block_size`` defaults to 4096). Memory: resident size
+(default 512, a sound card's size, as ``[online] block_size``). Memory: resident size
 sampled every 30 s of stream; its growth per 1000 rounds after the bootstrap.
 
     python experiments/bench/online.py             # 10-minute recording
     python experiments/bench/online.py --quick     # bundled room2d sample (30 s)
     python experiments/bench/online.py --realtime  # paced at real time (takes the recording's length)
     python experiments/bench/online.py --replay    # estimator only, on the arrivals of the last run
-    python experiments/bench/online.py --lag-s 0   # full iSAM2 instead of the 30 s fixed-lag smoother
+    python experiments/bench/online.py --lag-s 0   # full iSAM2 instead of the fixed-lag smoother ([online] lag_s, 15 s)
     python experiments/bench/online.py --block-size 4096 --lookahead-s 0.01   # other streaming settings
 """
 
@@ -75,7 +75,7 @@ def _config(lag_s: float | None, block_size: int | None = None, lookahead_s: flo
     cfg = load_run_config(None)
     cfg["isam2"].progress = False
     if lag_s is not None:
-        cfg["isam2"].lag_s = lag_s
+        cfg["online"].lag_s = lag_s
     if block_size is not None:
         cfg["online"].block_size = block_size
     if lookahead_s >= 0:
@@ -137,7 +137,7 @@ def bench(path: Path, speed: float | None, lag_s: float, block_size: int, lookah
             "delay": on["stream_delay_ms"], "bootstrap_ms": on["bootstrap_latency_ms"], "speed_x": on["speed_x"],
             "rmse_m": metrics.get("trajectory", {}).get("rmse_m"), "rebootstraps": metrics["info"]["rebootstraps"],
             "polish": metrics["info"].get("final_polish") or {}, **_solver(metrics["info"]),
-            "lag_s": cfg["isam2"].lag_s, **_memory(on["rss_mb"], metrics["info"]["bootstrap_rounds"]),
+            "lag_s": cfg["online"].lag_s, **_memory(on["rss_mb"], metrics["info"]["bootstrap_rounds"]),
             **_compare(ds, arrivals, cfg, t_s, xyz, speakers)}
 
 
@@ -194,7 +194,7 @@ def replay(path: Path, lag_s: float) -> dict:
             "rounds": est.info["n_rounds"], "latency": stats, "session": cpu_stats, "delay": None,
             "bootstrap_ms": 1e3 * session.bootstrap_s, "speed_x": stream_s / wall, "rmse_m": None,
             "polish": est.info.get("final_polish") or {}, **_solver(est.info),
-            "rebootstraps": session.rebootstraps, "lag_s": cfg["isam2"].lag_s,
+            "rebootstraps": session.rebootstraps, "lag_s": cfg["online"].lag_s,
             **_memory(rss, est.info["bootstrap_rounds"]),
             **_compare(ds, arr, cfg, est.t_s, est.position_m, est.speakers),
             "latency_per_1000": [float(np.median(lat[i:i + 1000])) for i in range(0, len(lat), 1000)],
@@ -255,7 +255,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="the bundled 30 s room2d sample instead of 10 minutes")
     ap.add_argument("--realtime", action="store_true", help="pace at real time instead of --speed max")
     ap.add_argument("--lag-s", type=float, default=None,
-                    help="[isam2] lag_s: > 0 = fixed-lag smoother of that lag (default: the config default, 30 s), "
+                    help="[online] lag_s: > 0 = fixed-lag smoother of that lag (default: the config default, 15 s), "
                          "0 = full iSAM2")
     ap.add_argument("--block-size", type=int, default=512, help="samples per audio block (default 512)")
     ap.add_argument("--lookahead-s", type=lambda v: WHOLE_WINDOW_S if v.lower() == "none" else float(v), default=-1.0,

@@ -56,6 +56,12 @@ LATE_RATIO = 1.5
 LATE_EXCESS = 0.005
 
 
+def insert_double(values: gtsam.Values, key: int, x: float) -> None:
+    """``values.insert(key, x)`` for a float, by keyword: pybind11 then skips the 45 overloads before the
+    float one by their argument names instead of trying to convert ``x`` to each type (9 us, not 23 us)."""
+    values.insert(j=key, c=float(x))
+
+
 @dataclass
 class GraphConfig:
     """Section ``[graph]``: measurement and motion models of the factor graph."""
@@ -418,18 +424,18 @@ class Problem:
         v = gtsam.Values()
         for i in range(i0, i1):
             v.insert(X(i), self.pose(st.position_m[i], st.yaw_rad[i]))
-            v.insert(B(i), float(st.bias_m[i]))
+            insert_double(v, B(i), st.bias_m[i])
             for m in range(self.m_start[i], self.m_start[i + 1]):
                 j = self.rounds.speaker[m]
                 if self.mark[m] and self.latency_free[j]:
-                    v.insert(C(i * self.J + j), float(st.bias_m[i] + st.latency_m[j]))
+                    insert_double(v, C(i * self.J + j), st.bias_m[i] + st.latency_m[j])
         if with_globals:
             if self.start_delta is not None:
                 v.insert(S(0), self.pose(st.position_m[0], st.yaw_rad[0]).compose(self.start_delta))
             for j in np.nonzero(self.active)[0]:
                 v.insert(L(j), st.speakers_m[j].astype(float))
                 if self.latency_free[j]:
-                    v.insert(D(j), float(st.latency_m[j]))
+                    insert_double(v, D(j), st.latency_m[j])
         return v
 
     def state(self, v: gtsam.Values, n: int, previous: State | None = None) -> State:
@@ -460,7 +466,7 @@ class Problem:
     def _linear(self, keys: list[int], coeffs: list[float], noise) -> gtsam.LinearContainerFactor:
         for k in keys:
             if k not in self._zero_keys:
-                self._zero.insert(k, 0.0)
+                insert_double(self._zero, k, 0.0)
                 self._zero_keys.add(k)
         args: list = []
         for k, a in zip(keys, coeffs):

@@ -84,7 +84,7 @@ class Isam2Config:
     #: online update (docs/backend.md, "iSAM2")
     relinearize_threshold: float = 0.002
     relinearize_threshold_rad: float = 0.005
-    relinearize_threshold_global: float = 0.002
+    relinearize_threshold_global: float = 0.005
     #: the relinearisation check runs every this many updates (each relinearisation of the speakers
     #: re-eliminates every clique that holds them)
     relinearize_skip: int = 5
@@ -943,12 +943,13 @@ class Isam2Tracker:
         return out
 
 
-def check_lag(acfg: Isam2Config, period_s: float) -> None:
-    """Refuse ``[isam2] lag_s`` shorter than the factors reach (``ConfigError``); 0 (full iSAM2) is fine."""
+def check_lag(acfg: Isam2Config, period_s: float, key: str = "[isam2] lag_s") -> None:
+    """Refuse a lag (``acfg.lag_s``, from the setting ``key``) shorter than the factors reach (``ConfigError``);
+    0 (full iSAM2) is fine."""
     # the clock and velocity factors reach two rounds back: those must still be in the window
     min_lag_s = MIN_LAG_PERIODS * period_s
     if 0 < acfg.lag_s < min_lag_s:
-        raise ConfigError(f"[isam2] lag_s = {acfg.lag_s!r}, expected 0 (full iSAM2) or at least "
+        raise ConfigError(f"{key} = {acfg.lag_s!r}, expected 0 (full iSAM2) or at least "
                           f"{MIN_LAG_PERIODS} emission periods ({min_lag_s:g} s)")
 
 

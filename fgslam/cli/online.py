@@ -53,7 +53,7 @@ def add_parser(sub) -> None:
                    help="TOML run configuration ([frontend], [graph], [init], [isam2], [online] sections)")
     p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], dest="overrides",
                    help="override one configuration value (TOML syntax for the value); repeatable, "
-                        "e.g. --set isam2.lag_s=10")
+                        "e.g. --set online.lag_s=10")
     status = p.add_mutually_exclusive_group()
     status.add_argument("--status", dest="status", action="store_true", default=None,
                         help="show the status line even when stderr is not a terminal")

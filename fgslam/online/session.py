@@ -13,7 +13,7 @@ but fed one round at a time, with only the odometry recorded so far:
 4. after that, every round goes to the :class:`~fgslam.backend.isam2.Isam2Tracker`
    of ``solve_isam2``: predicted from the latest estimate, added with one
    update; an update that fails re-bootstraps from a batch solve of everything
-   so far. By default iSAM2 runs as a fixed-lag smoother (``[isam2] lag_s``):
+   so far. By default iSAM2 runs as a fixed-lag smoother (``[online] lag_s``):
    rounds older than the lag are marginalised and keep their last estimate, so
    an update costs the same at any length of recording;
 5. at the end, the batch solve of :func:`~fgslam.backend.solve.solve_batch`
@@ -30,6 +30,7 @@ speakers, reference speaker) are taken once, on the bootstrap window.
 from __future__ import annotations
 
 import logging
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -60,6 +61,11 @@ class OnlineConfig:
 
     #: samples per audio block handed to the frontend
     block_size: int = 512
+    #: the tracker's fixed lag, s (0: full iSAM2), in place of ``[isam2] lag_s`` (the lag of ``fgslam run
+    #: --backend isam2``, whose result is iSAM2's own): every update gathers each speaker's factors in the
+    #: window, so a shorter lag is a cheaper update; here the written result is the batch polish's either
+    #: way (docs/online.md, "Relinearisation and lag, eighth session")
+    lag_s: float = 15.0
     #: the status line is redrawn at most this often, s
     status_interval_s: float = 0.25
     #: the status line's speaker sigmas (iSAM2 marginals) are refreshed at most this often, s
@@ -72,6 +78,8 @@ class OnlineConfig:
     def __post_init__(self) -> None:
         if self.block_size < 64:
             raise ConfigError(f"[online] block_size = {self.block_size}, expected at least 64 samples")
+        if self.lag_s < 0:
+            raise ConfigError(f"[online] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
         for name in ("status_interval_s", "sigma_interval_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[online] {name} = {getattr(self, name)!r}, expected a positive number")
@@ -152,9 +160,10 @@ class OnlineSession:
         self.gcfg: GraphConfig = sections.get("graph") or GraphConfig()
         self.icfg: InitConfig = sections.get("init") or InitConfig()
         ocfg: OnlineConfig = sections.get("online") or OnlineConfig()
-        # the solver is [isam2]'s (fixed lag by default: bounded update cost on a stream of any length)
-        self.acfg: Isam2Config = sections.get("isam2") or Isam2Config()
-        check_lag(self.acfg, ds.emission.period_s)  # before the stream opens, not at the bootstrap
+        # the solver is [isam2]'s with the lag of [online] (fixed lag by default: bounded update cost on a
+        # stream of any length)
+        self.acfg: Isam2Config = dataclasses.replace(sections.get("isam2") or Isam2Config(), lag_s=ocfg.lag_s)
+        check_lag(self.acfg, ds.emission.period_s, "[online] lag_s")  # before the stream opens, not at the bootstrap
         self.ds = replace(ds, arrivals=None, odometry=None)
         self.odometry = odometry if self.gcfg.use_odometry else None
         self.pending: Rounds | None = None  # rounds collected before the bootstrap
