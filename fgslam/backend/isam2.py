@@ -863,10 +863,10 @@ class Isam2Tracker:
         check, every ``relinearize_skip`` updates).
         """
         isam = self.isam if self.lag_s <= 0 else self.isam.getISAM2()
-        none = gtsam.VectorValues()
         try:
-            dx = isam.marginalFactor(X(i)).solve(none).at(X(i))
-            db = float(isam.marginalFactor(B(i)).solve(none).at(B(i))[0])
+            # the mean of their joint marginal (one call: 39 us; two marginalFactor calls took 71 us)
+            delta = isam.joint(X(i), B(i)).optimize()
+            dx, db = delta.at(X(i)), float(delta.at(B(i))[0])
         except RuntimeError:  # a clique marginal that does not eliminate: iSAM2's own estimate
             self.read_round(st, i)
             return
