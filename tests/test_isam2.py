@@ -97,11 +97,11 @@ def test_fixed_lag_finish_with_echoes_ends_at_the_batch_optimum():
     assert _largest_difference(batch, est) < VS_BATCH_M
 
 
-def _no_odometry_echoes(seed: int, lag_s: float = QUIET.lag_s):
+def _no_odometry_echoes(seed: int):
     """Batch and iSAM2 on 30 s of synthetic arrivals without odometry: latencies, 10 % echoes, 3 known speakers."""
     ds, _ = make_dataset(SyntheticConfig(seed=seed, duration_s=30.0, odometry=False, known_speakers=3, latency_ms=0.3,
                                          outlier_rate=0.1, arrival_sigma_s=20e-6))
-    cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": dataclasses.replace(QUIET, lag_s=lag_s)}
+    cfg = {"graph": GraphConfig(estimate_latency=True), "isam2": QUIET}
     return solve_batch(ds, cfg), solve_isam2(ds, cfg), ds
 
 
@@ -121,8 +121,7 @@ def test_finish_completes_the_iterations_with_lm(monkeypatch):
         return result
 
     monkeypatch.setattr(isam2.Isam2Tracker, "finish", keep)
-    # every round in the window (a 30 s lag): with 15 s this seed's iterations end at the optimum without LM
-    batch, est, ds = _no_odometry_echoes(2, lag_s=30.0)
+    batch, est, ds = _no_odometry_echoes(2)
     assert est.info["final_lm"] >= 1
     tracker, result = ended[0]
     again = tracker._solve_all(gtsam.Values(result), tracker.n_rounds, "test")

@@ -7,8 +7,9 @@ Tolerances (physical units):
   ends in the batch solve's own optimum, poses and speakers within ``POLISH_VS_BATCH_M`` = 0.5 mm
   (both pass through the Huber optimum: 1.3 mm apart without it on this sample); iSAM2's
   own last estimate (before the final batch polish) within ``ISAM2_ALONE_M`` = 1 cm
-  too (``LAG_ALONE_M`` = 5 cm for a 10 s fixed lag, whose old poses are frozen while
-  the map still moves by ~3 cm on this short sample);
+  too at the default 15 s lag (measured 6.9 mm; 3.9 mm at 30 s, where no round of
+  this 30 s sample leaves the window; ``LAG_ALONE_M`` = 5 cm for a 10 s fixed lag,
+  whose old poses are frozen while the map still moves by ~3 cm on this short sample);
 * after dropped blocks and a silent gap, the poses of the last
   ``RECOVER_SPAN_S`` = 5 s within ``RECOVERED_M`` = 2 cm of the undisturbed run
   (both then see the same audio; the undisturbed run is itself 1-5 cm from truth

@@ -69,7 +69,7 @@ def _session(ds, lag_s: float = 30.0):
     return OnlineSession(ds, sections, OdometryStream(ds.odometry) if ds.odometry is not None else None)
 
 
-# the 25 s recordings are shorter than the default 30 s lag: the 1 s lags marginalise rounds as they go
+# the 25 s recordings are shorter than a 30 s lag: the 1 s lags marginalise rounds as they go
 @pytest.mark.parametrize("dimension, odometry, lag_s", [(2, True, 30.0), (2, True, 0.0), (3, True, 30.0),
                                                         (2, False, 30.0), (2, True, 1.0), (3, True, 0.0),
                                                         (2, False, 1.0)])

@@ -21,7 +21,7 @@ on seeds 1 / 2 / 3); the summary table gives the worst seed per figure.
 
 Scaling: synthetic arrivals (``fgslam.backend.synthetic``, 4 speakers, 0.1 s
 rounds) at 1k / 5k / 10k rounds: batch solve time (initialisation, graph
-building, LM, whole call), and for full iSAM2 and the fixed-lag smoother (the default ``[isam2] lag_s``, 15 s)
+building, LM, whole call), and for full iSAM2 and the fixed-lag smoother (the default ``[isam2] lag_s``, 30 s)
 the update median / p95 / max, the median update time of the first and the
 last 1000 updates (the per-update cost must not grow), and the largest
 iSAM2-vs-batch distance over every pose and speaker.

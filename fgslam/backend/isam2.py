@@ -81,7 +81,8 @@ class Isam2Config:
     #: relinearisation thresholds (m, rad): an estimate further than this from its linearisation point is
     #: relinearised. Coarse ones (1 cm / 5 cm) left iSAM2 centimetres from the batch optimum before the
     #: finish was completed by LM; 2 mm instead of 1 mm changes nothing there and saves a third of the mean
-    #: online update (docs/backend.md, "iSAM2")
+    #: online update; the speakers' (``_global``) 5 mm instead of 2 mm another quarter, as relinearising a
+    #: speaker re-eliminates the whole tree (docs/backend.md, "iSAM2")
     relinearize_threshold: float = 0.002
     relinearize_threshold_rad: float = 0.005
     relinearize_threshold_global: float = 0.005
@@ -94,7 +95,8 @@ class Isam2Config:
     wildfire_threshold: float = 0.001
     #: > 0: fixed-lag smoother -- rounds older than this many seconds are marginalised (they keep the
     #: estimate they had when they left the window), so an update costs the same at any length of
-    #: recording; 0: full iSAM2 (every pose stays; the update cost grows slowly with the recording)
+    #: recording; 0: full iSAM2 (every pose stays; the update cost grows slowly with the recording).
+    #: ``fgslam run --backend isam2``'s; the online tracker has its own, ``[online] lag_s``
     lag_s: float = 30.0
     #: fixed lag: rounds leave the window in chunks of this many seconds (at most half the lag; 0: one
     #: round per update)

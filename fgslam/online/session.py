@@ -29,8 +29,8 @@ speakers, reference speaker) are taken once, on the bootstrap window.
 
 from __future__ import annotations
 
-import logging
 import dataclasses
+import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -63,8 +63,8 @@ class OnlineConfig:
     block_size: int = 512
     #: the tracker's fixed lag, s (0: full iSAM2), in place of ``[isam2] lag_s`` (the lag of ``fgslam run
     #: --backend isam2``, whose result is iSAM2's own): every update gathers each speaker's factors in the
-    #: window, so a shorter lag is a cheaper update; here the written result is the batch polish's either
-    #: way (docs/online.md, "Relinearisation and lag, eighth session")
+    #: window, so a shorter lag is a cheaper update; with ``final_polish`` the written result is the batch
+    #: polish's at any lag (docs/online.md, "Relinearisation and lag")
     lag_s: float = 15.0
     #: the status line is redrawn at most this often, s
     status_interval_s: float = 0.25
@@ -151,7 +151,8 @@ class OnlineSession:
         Speakers, ``[emission]``, ``[start]``, odometry noise; its arrivals and
         odometry are not read (they come from the stream).
     sections : dict
-        Typed config sections ``"graph"``, ``"init"``, ``"isam2"`` (missing ones default).
+        Typed config sections ``"graph"``, ``"init"``, ``"isam2"``, ``"online"`` (missing ones default; the
+        tracker's lag is ``[online] lag_s``, not ``[isam2] lag_s``).
     odometry : OdometryStream, optional
         The platform's odometry, read only up to the stream time.
     """
@@ -162,7 +163,11 @@ class OnlineSession:
         ocfg: OnlineConfig = sections.get("online") or OnlineConfig()
         # the solver is [isam2]'s with the lag of [online] (fixed lag by default: bounded update cost on a
         # stream of any length)
-        self.acfg: Isam2Config = dataclasses.replace(sections.get("isam2") or Isam2Config(), lag_s=ocfg.lag_s)
+        acfg = sections.get("isam2") or Isam2Config()
+        if acfg.lag_s != Isam2Config.lag_s:
+            log.warning("[isam2] lag_s = %g is the lag of fgslam run --backend isam2; the online tracker's is "
+                        "[online] lag_s = %g", acfg.lag_s, ocfg.lag_s)
+        self.acfg: Isam2Config = dataclasses.replace(acfg, lag_s=ocfg.lag_s)
         check_lag(self.acfg, ds.emission.period_s, "[online] lag_s")  # before the stream opens, not at the bootstrap
         self.ds = replace(ds, arrivals=None, odometry=None)
         self.odometry = odometry if self.gcfg.use_odometry else None
