@@ -43,6 +43,7 @@ import numpy as np  # noqa: E402
 
 from fgslam.backend.solve import solve_batch  # noqa: E402
 from fgslam.cli.main import main as fgslam_main  # noqa: E402
+from fgslam.errors import FgslamError  # noqa: E402
 from fgslam.online.run import rss_mb, run_online  # noqa: E402
 from fgslam.runner import load_run_config  # noqa: E402
 from fgslam.sim import bank_digest  # noqa: E402
@@ -72,15 +73,16 @@ def long_recording() -> Path:
 
 
 def _config(lag_s: float | None, block_size: int | None = None, lookahead_s: float = -1.0) -> dict:
-    cfg = load_run_config(None)
-    cfg["isam2"].progress = False
+    """The default run configuration with the benchmark's settings, validated as a config file's
+    (``ConfigError`` for a bad value)."""
+    doc: dict = {"isam2": {"progress": False}, "online": {}}
     if lag_s is not None:
-        cfg["online"].lag_s = lag_s
+        doc["online"]["lag_s"] = lag_s
     if block_size is not None:
-        cfg["online"].block_size = block_size
+        doc["online"]["block_size"] = block_size
     if lookahead_s >= 0:
-        cfg["frontend"].lookahead_s = lookahead_s
-    return cfg
+        doc["frontend"] = {"lookahead_s": lookahead_s}
+    return load_run_config(doc, "command line")
 
 
 def _stats(x: list[float]) -> dict:
@@ -264,6 +266,10 @@ def main() -> None:
                     help="estimator only: replay the streamed arrivals of an earlier run (or batch-detected ones)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    try:
+        _config(args.lag_s, args.block_size, args.lookahead_s)  # bad settings refused before the minute of simulation
+    except FgslamError as exc:
+        ap.error(str(exc))
     path = REPO / "data" / "room2d" if args.quick else long_recording()
     result = replay(path, args.lag_s) if args.replay else bench(path, 1.0 if args.realtime else None, args.lag_s,
                                                                args.block_size, args.lookahead_s)
