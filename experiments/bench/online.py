@@ -115,10 +115,9 @@ def _memory(rss_mb: list, bootstrap_rounds: int) -> dict:
             "rss_per_1000_rounds_mb": float((after[-1, 1] - after[0, 1]) / max(1, after[-1, 2] - after[0, 2]) * 1000)}
 
 
-def bench(path: Path, speed: float | None, lag_s: float, block_size: int, lookahead_s: float) -> dict:
+def bench(path: Path, speed: float | None, cfg: dict) -> dict:
     """End to end: recording -> streaming frontend -> session -> results, then the batch comparison."""
     ds = load_dataset(path)
-    cfg = _config(lag_s, block_size, lookahead_s)
     events: list[tuple[float, float]] = []  # (processing ms, stream delay s) per pose update
     with tempfile.TemporaryDirectory(prefix="fgslam-bench-online-") as out:
         metrics = run_online(ds, out, cfg, speed=speed,
@@ -155,7 +154,7 @@ def _arrivals_cache(path: Path) -> Path:
     return Path(f"/tmp/fgslam-online-arrivals-{path.name}.csv")
 
 
-def replay(path: Path, lag_s: float) -> dict:
+def replay(path: Path, cfg: dict) -> dict:
     """Estimator only: the streamed arrivals of an earlier end-to-end run fed round by round to the session."""
     ds = load_dataset(path)
     cache = _arrivals_cache(path)
@@ -165,7 +164,6 @@ def replay(path: Path, lag_s: float) -> dict:
         save_arrivals(detect(ds, progress=False), ds.speaker_ids, cache)
     arr = _load_arrivals(cache, cache.name, ds.speaker_ids, True)
     chirp_s = max(len(waveform(s.chirp, ds.audio.fs_hz, ds.root)) for s in ds.speakers) / ds.audio.fs_hz
-    cfg = _config(lag_s)
     out_s = cfg["frontend"].lookahead_s + cfg["online"].block_size / 2 / ds.audio.fs_hz
     session = OnlineSession(ds, cfg, OdometryStream(ds.odometry) if ds.odometry is not None else None)
     bounds = np.searchsorted(arr.round, np.unique(arr.round))
@@ -267,12 +265,11 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
-        _config(args.lag_s, args.block_size, args.lookahead_s)  # bad settings refused before the minute of simulation
+        cfg = _config(args.lag_s, args.block_size, args.lookahead_s)  # refused before the minute of simulation
     except FgslamError as exc:
         ap.error(str(exc))
     path = REPO / "data" / "room2d" if args.quick else long_recording()
-    result = replay(path, args.lag_s) if args.replay else bench(path, 1.0 if args.realtime else None, args.lag_s,
-                                                               args.block_size, args.lookahead_s)
+    result = replay(path, cfg) if args.replay else bench(path, 1.0 if args.realtime else None, cfg)
     print(table(result))
 
 

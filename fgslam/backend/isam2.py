@@ -36,7 +36,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, D, L, S, X
 
-from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, position_sigma_m
+from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, insert_double, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
 from fgslam.backend.measurements import Columns
 from fgslam.backend.mirror import EXPLORE_CONVERGED_M, resolve_mirrors, warn_ambiguous
@@ -762,7 +762,7 @@ class Isam2Tracker:
                 cls = gtsam.BetweenFactorPoint2 if p.d == 2 else gtsam.BetweenFactorPoint3
                 g.add(cls(old, new, np.zeros(p.d), gtsam.noiseModel.Isotropic.Sigma(p.d, TIE_SIGMA_M)))
             else:
-                v.insert(new, self.isam.calculateEstimateDouble(old))
+                insert_double(v, new, self.isam.calculateEstimateDouble(old))
                 g.add(gtsam.BetweenFactorDouble(old, new, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, TIE_SIGMA_M)))
             self._rekey[key] = new
         return g
