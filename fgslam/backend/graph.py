@@ -33,7 +33,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, C, D, L, S, X
 
-from fgslam.backend.measurements import Rounds, rotation
+from fgslam.backend.measurements import Rounds, rotate
 from fgslam.errors import ConfigError, SolverError
 from fgslam.tools.dataset import Dataset
 
@@ -60,6 +60,14 @@ def insert_double(values: gtsam.Values, key: int, x: float) -> None:
     """``values.insert(key, x)`` for a float, by keyword: pybind11 then skips the 45 overloads before the
     float one by their argument names instead of trying to convert ``x`` to each type (9 us, not 23 us)."""
     values.insert(j=key, c=float(x))
+
+
+def insert_pose(values: gtsam.Values, key: int, pose: gtsam.Pose2 | gtsam.Pose3) -> None:
+    """``values.insert(key, pose)`` by keyword, as :func:`insert_double` (2.2 us, not 4.2 us)."""
+    if isinstance(pose, gtsam.Pose2):
+        values.insert(j=key, pose2=pose)
+    else:
+        values.insert(j=key, pose3=pose)
 
 
 @dataclass
@@ -187,6 +195,7 @@ class Problem:
         self._range_noise_init = _robust("huber", cfg.robust_k, base)
         self._link_noise = gtsam.noiseModel.Isotropic.Sigma(1, LINK_SIGMA_M)
         self._zero = gtsam.Values()  # linearisation point of the linear factors
+        self._blocks: dict[tuple, list[np.ndarray]] = {}  # the linear factors' (1, 1) blocks by coefficients
         self._zero_keys: set[int] = set()
         self._range_cls = gtsam.RangeFactorWithTransformBias2D if self.d == 2 else gtsam.RangeFactorWithTransformBias3D
         # per-round slices of the (round-sorted) arrivals
@@ -280,16 +289,14 @@ class Problem:
         v = (st.position_m[hi] - st.position_m[lo]) / np.where(dt > 0, dt, np.inf)[:, None]
         m = np.arange(self.m_start[i0], self.m_start[i1])
         k = r.round_idx[m] - i0
-        rot = rotation(st.yaw_rad[r.round_idx[m]], self.d)
-        r.sensor_offset_m[m] = np.einsum("nji,nj->ni", rot, v[k] * r.dt_s[m][:, None])
+        r.sensor_offset_m[m] = rotate(st.yaw_rad[r.round_idx[m]], v[k] * r.dt_s[m][:, None], inverse=True)
 
     def residuals(self, st: State, n: int | None = None) -> np.ndarray:
         """Residuals ``|x + R off - s| + b + d - z`` (m) of the used arrivals ``m_idx`` (of the first ``n`` rounds)."""
         r = self.rounds
         m = self.used_arrivals(n)
         i, j = r.round_idx[m], r.speaker[m]
-        rot = rotation(st.yaw_rad[i], self.d)
-        p = st.position_m[i] + np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
+        p = st.position_m[i] + rotate(st.yaw_rad[i], r.sensor_offset_m[m])
         return np.linalg.norm(p - st.speakers_m[j], axis=1) + st.bias_m[i] + st.latency_m[j] - r.range_m[m]
 
     def used_arrivals(self, n: int | None = None) -> np.ndarray:
@@ -423,7 +430,7 @@ class Problem:
         """Values of rounds [i0, i1) (and of speakers and latencies when ``with_globals``)."""
         v = gtsam.Values()
         for i in range(i0, i1):
-            v.insert(X(i), self.pose(st.position_m[i], st.yaw_rad[i]))
+            insert_pose(v, X(i), self.pose(st.position_m[i], st.yaw_rad[i]))
             insert_double(v, B(i), st.bias_m[i])
             for m in range(self.m_start[i], self.m_start[i + 1]):
                 j = self.rounds.speaker[m]
@@ -468,9 +475,12 @@ class Problem:
             if k not in self._zero_keys:
                 insert_double(self._zero, k, 0.0)
                 self._zero_keys.add(k)
+        blocks = self._blocks.get(tuple(coeffs))
+        if blocks is None:  # (a round's clock factor has the coefficients of the one before)
+            blocks = self._blocks[tuple(coeffs)] = [np.array([[a]]) for a in coeffs]
         args: list = []
-        for k, a in zip(keys, coeffs):
-            args += [k, np.array([[a]])]
+        for k, a in zip(keys, blocks):
+            args += [k, a]
         return gtsam.LinearContainerFactor(gtsam.JacobianFactor(*args, np.zeros(1), noise), self._zero)
 
     def round_factors(self, i0: int, i1: int, initial: bool = False,

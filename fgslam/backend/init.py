@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fgslam.backend.graph import Problem, State
-from fgslam.backend.measurements import rotation
+from fgslam.backend.measurements import rotate, rotation
 from fgslam.backend.optimize import levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
 from frontend.kernels import jit
@@ -269,8 +269,7 @@ def sensor_positions(problem: Problem, st: State, m: np.ndarray) -> np.ndarray:
     """Microphone position at arrivals ``m`` in the frame of ``st`` (pose plus rotated body offset)."""
     r = problem.rounds
     i = r.round_idx[m]
-    rot = rotation(st.yaw_rad[i], problem.d)
-    return st.position_m[i] + np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
+    return st.position_m[i] + rotate(st.yaw_rad[i], r.sensor_offset_m[m])
 
 
 def _search_box(p: np.ndarray, margin: float, d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -623,8 +622,7 @@ def _localize_block(problem: Problem, st: State, idx: np.ndarray, last: int) -> 
     # the used arrivals of rounds idx[0]..idx[-1]: a slice of the round-sorted arrivals, not a scan of all
     lo, hi = problem.m_start[idx[0]], problem.m_start[idx[-1] + 1]
     m = lo + np.nonzero(problem.mark[lo:hi])[0]
-    rot = rotation(st.yaw_rad[r.round_idx[m]], d)
-    off = np.einsum("nij,nj->ni", rot, r.sensor_offset_m[m])
+    off = rotate(st.yaw_rad[r.round_idx[m]], r.sensor_offset_m[m])
     q, z, s = r.round_idx[m] - idx[0], r.range_m[m] - st.latency_m[r.speaker[m]], st.speakers_m[r.speaker[m]]
     x, b, _ = localize(off, q, z, s, x_pred, b_pred, sig_x, sig_b, 3 * cfg.range_sigma_m, cfg.range_sigma_m)
     # each round's fit, or its prediction refined under the graph's kernel where that scores better (see

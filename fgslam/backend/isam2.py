@@ -806,18 +806,25 @@ class Isam2Tracker:
         t0 = self.problem.rounds.t_s[0]
         return t0 + np.ceil((t - t0) / c - 1e-9) * c
 
-    def _timestamps(self, values: gtsam.Values, i: int) -> dict[int, float]:
-        """Smoother time of each new key (its round's); speakers and latencies: that of round ``i``."""
+    def _timestamps(self, values: gtsam.Values, i: int, one_round: bool = False) -> dict[int, float]:
+        """Smoother time of each new key (its round's); speakers and latencies: that of round ``i``.
+
+        ``one_round``: ``values`` hold round ``i``'s variables only (an update's), all at its time.
+        """
         problem = self.problem
-        keys = list(values.keys())
-        rounds = []  # each key's round
-        for key in keys:
-            sym = gtsam.Symbol(key)
-            c, idx = chr(sym.chr()), sym.index()
-            rounds.append(i if c in "ld" else 0 if c == "s" else idx // problem.J if c == "c" else idx)
-        t = self._stamps(np.array(rounds + [i], dtype=np.int64))
-        latest = float(t[-1])
-        out = {key: float(tk) for key, tk in zip(keys, t)}
+        if one_round:  # (reading each key's symbol cost more than the rest of the update's Python)
+            latest = float(self._stamps(np.array([i]))[0])
+            out = dict.fromkeys(values.keys(), latest)
+        else:
+            keys = list(values.keys())
+            rounds = []  # each key's round
+            for key in keys:
+                sym = gtsam.Symbol(key)
+                c, idx = chr(sym.chr()), sym.index()
+                rounds.append(i if c in "ld" else 0 if c == "s" else idx // problem.J if c == "c" else idx)
+            t = self._stamps(np.array(rounds + [i], dtype=np.int64))
+            latest = float(t[-1])
+            out = {key: float(tk) for key, tk in zip(keys, t)}
         for j in np.nonzero(problem.active)[0]:
             out[L(int(j))] = latest
         for j in np.nonzero(problem.latency_free)[0]:
@@ -837,7 +844,7 @@ class Isam2Tracker:
         for m in range(self.frozen, upto):
             self.read_round(st, m)
         self.frozen = max(self.frozen, upto)
-        self.isam.update(g, v, self._timestamps(v, i), remove)
+        self.isam.update(g, v, self._timestamps(v, i, one_round=True), remove)
         return list(self.isam.getISAM2Result().getNewFactorsIndices())
 
     # ------------------------------------------------------------------ reading the estimate

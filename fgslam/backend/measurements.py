@@ -75,6 +75,23 @@ def rotation(yaw_rad: np.ndarray, dimension: int) -> np.ndarray:
     return r
 
 
+def rotate(yaw_rad: np.ndarray, vec_m: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """Each row of ``vec_m`` (N, d) rotated about z by its ``yaw_rad`` (N,): R v, or R^T v with ``inverse``.
+
+    The same sums of products as ``einsum`` over :func:`rotation`'s matrices, to the bit, without building
+    them (the online session rotates a round's few offsets each round).
+    """
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    if inverse:
+        s = -s
+    out = np.empty_like(vec_m, dtype=float)
+    out[:, 0] = c * vec_m[:, 0] - s * vec_m[:, 1]
+    out[:, 1] = s * vec_m[:, 0] + c * vec_m[:, 1]
+    if vec_m.shape[1] == 3:
+        out[:, 2] = vec_m[:, 2]
+    return out
+
+
 def interpolate_odometry(ds: Dataset, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Odometry position (N, d) and unwrapped yaw (N,) at times ``t_s`` (linear, clamped at the ends)."""
     odo = ds.odometry
@@ -116,8 +133,10 @@ def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:
         raise SolverError(f"dataset '{ds.name}': no [emission] table, the round model needs period_s")
     c = ds.speed_of_sound_mps
     period, first = ds.emission.period_s, ds.emission.first_s or 0.0
-    step = np.diff(arr.round)
-    if (step >= 0).all():  # sorted by round, as arrivals are: np.unique's result without its sort
+    step = None if (arr.round == arr.round[0]).all() else np.diff(arr.round)
+    if step is None:  # one round (each call of the online session)
+        k, round_idx = arr.round[:1], np.zeros(len(arr), dtype=np.int64)
+    elif (step >= 0).all():  # sorted by round, as arrivals are: np.unique's result without its sort
         starts = np.concatenate([[True], step > 0])
         k, round_idx = arr.round[starts], np.cumsum(starts) - 1
     else:
@@ -136,8 +155,7 @@ def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:
         # at the pose times and the arrival times in one pass (the heading unwrapped once)
         pos, yaw = interpolate_odometry(ds, np.concatenate([t_pose, arr.t_s]))
         odo_pos, odo_yaw, p_arr = pos[:len(k)], yaw[:len(k)], pos[len(k):]
-        rot = rotation(odo_yaw[round_idx], d)
-        offset = np.einsum("nji,nj->ni", rot, p_arr - odo_pos[round_idx])
+        offset = rotate(odo_yaw[round_idx], p_arr - odo_pos[round_idx], inverse=True)
     return Rounds(k=k, t_s=t_pose, round_idx=round_idx, speaker=arr.speaker.astype(np.int64), range_m=range_m,
                   dt_s=dt, odo_position_m=odo_pos, odo_yaw_rad=odo_yaw, sensor_offset_m=offset,
                   n_speakers=len(ds.speakers), dimension=d,
