@@ -177,21 +177,42 @@ def test_without_odometry_and_after_a_failed_update(monkeypatch, lag_s):
     assert _largest_difference(est, batch) < VS_BATCH_M
 
 
-def test_online_session_runs_the_loop_of_solve_isam2(ds40):
-    sections = {"isam2": dataclasses.replace(QUIET, lag_s=10.0), "online": OnlineConfig(final_polish=False)}
-    session = OnlineSession(ds40, sections, OdometryStream(ds40.odometry))
-    arr = ds40.arrivals
+def _stream(ds, online: OnlineConfig, acfg: Isam2Config = QUIET) -> OnlineSession:
+    """``ds``'s arrivals fed to an online session round by round."""
+    session = OnlineSession(ds, {"isam2": acfg, "online": online}, OdometryStream(ds.odometry))
+    arr = ds.arrivals
     order = np.lexsort((arr.speaker, arr.round))
     rounds = arr.round[order]
     for r in np.unique(rounds):
         m = order[rounds == r]
         session.add_round([Arrival(int(arr.round[k]), int(arr.speaker[k]), float(arr.t_s[k]), 20.0, 1.0, 0.0)
                            for k in m], float(arr.t_s[m].max()) + 0.2)
-    online = session.estimate()
-    offline = solve_isam2(ds40, {"isam2": dataclasses.replace(QUIET, lag_s=10.0)})
+    return session
+
+
+def test_online_session_runs_the_loop_of_solve_isam2(ds40):
+    # the same settings as solve_isam2's (the online tracker has its own lag and relinearisation)
+    acfg = dataclasses.replace(QUIET, lag_s=10.0)
+    online = _stream(ds40, OnlineConfig(final_polish=False, lag_s=10.0, relinearize_skip=acfg.relinearize_skip),
+                     acfg).estimate()
+    offline = solve_isam2(ds40, {"isam2": acfg})
     assert online.info["backend"] == "online-fixed-lag" and online.info["final_polish"] == {}
     assert len(online.t_s) == len(offline.t_s)
     assert np.linalg.norm(online.position_m - offline.position_m, axis=1).max() < SAME_LOOP_M
+
+
+def test_online_tracker_does_not_relinearise_while_streaming_with_a_fixed_lag(ds40):
+    # [online] relinearize_skip = 0: no relinearisation check in the per-round updates (only the final
+    # iterations relinearise); a positive value checks every that many updates, as [isam2]'s does
+    quiet = _stream(ds40, OnlineConfig(final_polish=False))
+    assert quiet.tracking and quiet.tracker.relinearized == 0
+    checked = _stream(ds40, OnlineConfig(final_polish=False, relinearize_skip=5))
+    assert checked.tracker.relinearized > 0
+    # full iSAM2 has no stale-linearisation re-solve: there [isam2] relinearize_skip applies
+    full = OnlineSession(ds40, {"isam2": QUIET, "online": OnlineConfig(lag_s=0.0)})
+    assert full.acfg.relinearize_skip == QUIET.relinearize_skip
+    with pytest.raises(ConfigError, match=r"\[online\] relinearize_skip = -1"):
+        OnlineConfig(relinearize_skip=-1)
 
 
 def test_bad_isam2_config_gets_a_clear_error():

@@ -6,8 +6,10 @@ Tolerances (physical units):
   speaker within ``ONLINE_VS_BATCH_M`` = 1 cm (the issue's target); the final polish
   ends in the batch solve's own optimum, poses and speakers within ``POLISH_VS_BATCH_M`` = 0.5 mm
   (both pass through the Huber optimum: 1.3 mm apart without it on this sample); iSAM2's
-  own last estimate (before the final batch polish) within ``ISAM2_ALONE_M`` = 1 cm
-  too at the default 15 s lag (measured 6.9 mm; 3.9 mm at 30 s, where no round of
+  own last estimate (before the final batch polish) within ``ISAM2_ALONE_M`` = 2 cm
+  at the default 15 s lag, without relinearisation while streaming (measured 11.5 mm:
+  the rounds that left the window keep their estimate as streamed; 6.9 mm with a
+  relinearisation check every 5 updates; 3.9 mm at 30 s, where no round of
   this 30 s sample leaves the window; ``LAG_ALONE_M`` = 5 cm for a 10 s fixed lag,
   whose old poses are frozen while the map still moves by ~3 cm on this short sample);
 * after dropped blocks and a silent gap, the poses of the last
@@ -47,7 +49,7 @@ from fgslam.tools.results import read_tum
 DATA = Path(__file__).resolve().parents[1] / "data"
 ONLINE_VS_BATCH_M = 0.01
 POLISH_VS_BATCH_M = 0.5e-3
-ISAM2_ALONE_M = 0.01
+ISAM2_ALONE_M = 0.02
 LAG_ALONE_M = 0.05
 RECOVERED_M = 0.02
 RECOVER_SPAN_S = 5.0

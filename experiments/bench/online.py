@@ -21,6 +21,7 @@ sampled every 30 s of stream; its growth per 1000 rounds after the bootstrap.
     python experiments/bench/online.py --realtime  # paced at real time (takes the recording's length)
     python experiments/bench/online.py --replay    # estimator only, on the arrivals of the last run
     python experiments/bench/online.py --lag-s 0   # full iSAM2 instead of the fixed-lag smoother ([online] lag_s, 15 s)
+    python experiments/bench/online.py --relinearize-skip 5   # a relinearisation check every 5 updates (default: none)
     python experiments/bench/online.py --block-size 4096 --lookahead-s 0.01   # other streaming settings
 """
 
@@ -72,12 +73,15 @@ def long_recording() -> Path:
     return LONG
 
 
-def _config(lag_s: float | None, block_size: int | None = None, lookahead_s: float = -1.0) -> dict:
+def _config(lag_s: float | None, block_size: int | None = None, lookahead_s: float = -1.0,
+            relinearize_skip: int | None = None) -> dict:
     """The default run configuration with the benchmark's settings, validated as a config file's
     (``ConfigError`` for a bad value)."""
     doc: dict = {"isam2": {"progress": False}, "online": {}}
     if lag_s is not None:
         doc["online"]["lag_s"] = lag_s
+    if relinearize_skip is not None:
+        doc["online"]["relinearize_skip"] = relinearize_skip
     if block_size is not None:
         doc["online"]["block_size"] = block_size
     if lookahead_s >= 0:
@@ -224,7 +228,7 @@ def table(r: dict) -> str:
          f"{ses['median']:.1f} / {ses['p95']:.1f} / {ses['max']:.1f}", ""),
         ("  iSAM2 update median / p95 / mean (ms)",
          f"{r['update']['median']:.2f} / {r['update']['p95']:.2f} / {r['update']['mean']:.2f}",
-         "(p95: relinearisation checks, chunks leaving the lag)"),
+         "(p95: chunks leaving the lag; relinearisation checks, if on)"),
         ("  prediction and factors, median (ms)", f"{r['predict_ms']:.2f}", "(the tracker's work before the update)"),
         ("bootstrap round latency (ms)", f"{r['bootstrap_ms']:.0f}", ""),
         ("stream delay median / p95 (ms)", f"{dly['median']:.1f} / {dly['p95']:.1f}", "(look-ahead + block fill)"),
@@ -257,6 +261,9 @@ def main() -> None:
     ap.add_argument("--lag-s", type=float, default=None,
                     help="[online] lag_s: > 0 = fixed-lag smoother of that lag (default: the config default, 15 s), "
                          "0 = full iSAM2")
+    ap.add_argument("--relinearize-skip", type=int, default=None,
+                    help="[online] relinearize_skip: a relinearisation check every this many updates "
+                         "(default: the config default, 0 = none while streaming with a fixed lag)")
     ap.add_argument("--block-size", type=int, default=512, help="samples per audio block (default 512)")
     ap.add_argument("--lookahead-s", type=lambda v: WHOLE_WINDOW_S if v.lower() == "none" else float(v), default=-1.0,
                     help="[frontend] lookahead_s, s ('none': whole search windows; default: the config default)")
@@ -265,7 +272,8 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
-        cfg = _config(args.lag_s, args.block_size, args.lookahead_s)  # refused before the minute of simulation
+        # refused before the minute of simulation
+        cfg = _config(args.lag_s, args.block_size, args.lookahead_s, args.relinearize_skip)
     except FgslamError as exc:
         ap.error(str(exc))
     path = REPO / "data" / "room2d" if args.quick else long_recording()

@@ -226,6 +226,7 @@ class Isam2Tracker:
         self.rebootstraps = 0
         self.final_resolves = 0  # fixed lag: batch re-solves at finish (:meth:`_relinearize_stale`)
         self.tracking_resolves = 0  # fixed lag: the same while tracking (:meth:`add_round`)
+        self.relinearized = 0  # variables relinearised by the per-round updates (their relinearisation checks)
         #: fixed lag, while tracking: the round of the next stale-linearisation check, and the rounds between checks
         self._stale_next, self._stale_every = 0, STALE_CHECK_ROUNDS
         self.final_huber_passes = 0  # finish: batch re-solves through the Huber optimum (:meth:`_huber_detour`)
@@ -835,7 +836,9 @@ class Isam2Tracker:
                 remove: list[int]) -> list[int]:
         """One solver update (removing the factors ``remove``); the solver's indices of the factors of ``g``."""
         if self.lag_s <= 0:
-            return list(self.isam.update(g, v, remove).getNewFactorsIndices())
+            result = self.isam.update(g, v, remove)
+            self.relinearized += result.getVariablesRelinearized()
+            return list(result.getNewFactorsIndices())
         # rounds leaving the window: keep their last estimate (they are marginalised in this update); the
         # first round that stays is read now too, as the marginalisation disturbs its neighbour's estimate
         t = self._stamps(slice(self.frozen, i + 1))  # (rounds before frozen have left already)
@@ -845,7 +848,9 @@ class Isam2Tracker:
             self.read_round(st, m)
         self.frozen = max(self.frozen, upto)
         self.isam.update(g, v, self._timestamps(v, i, one_round=True), remove)
-        return list(self.isam.getISAM2Result().getNewFactorsIndices())
+        result = self.isam.getISAM2Result()
+        self.relinearized += result.getVariablesRelinearized()
+        return list(result.getNewFactorsIndices())
 
     # ------------------------------------------------------------------ reading the estimate
     def read_round(self, st: State, i: int) -> None:
@@ -939,7 +944,7 @@ class Isam2Tracker:
                 "speaker_segments": self.segment + 1,
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
                 "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
-                "tracking_resolves": self.tracking_resolves,
+                "tracking_resolves": self.tracking_resolves, "relinearized_variables": self.relinearized,
                 "final_huber_passes": self.final_huber_passes,
                 "final_iterations": self.final_iterations_run, "final_lm": self.final_lm,
                 "mirror_moves": self.mirror_moves, "mirror_resolves": self.mirror_resolves, **self.mirror_info,

@@ -15,7 +15,9 @@ but fed one round at a time, with only the odometry recorded so far:
    update; an update that fails re-bootstraps from a batch solve of everything
    so far. By default iSAM2 runs as a fixed-lag smoother (``[online] lag_s``):
    rounds older than the lag are marginalised and keep their last estimate, so
-   an update costs the same at any length of recording;
+   an update costs the same at any length of recording; and each round is
+   linearised once, at its prediction (``[online] relinearize_skip``: no
+   relinearisation check while streaming, only in the final iterations);
 5. at the end, the batch solve of :func:`~fgslam.backend.solve.solve_batch`
    (:func:`~fgslam.backend.solve.batch_refine`: LM, with echoes through the Huber
    optimum, noise refit, LM) started from iSAM2's last estimate
@@ -53,6 +55,9 @@ log = logging.getLogger(__name__)
 
 #: odometry kept before a round's first arrival when its measurements are built, s
 ODOMETRY_MARGIN_S = 1.0
+#: ``relinearize_skip`` of no relinearisation check while streaming (iSAM2 checks every this many updates;
+#: the final iterations force theirs)
+NO_RELINEARIZATION = 2 ** 31 - 1
 
 
 @dataclass
@@ -66,6 +71,13 @@ class OnlineConfig:
     #: window, so a shorter lag is a cheaper update; with ``final_polish`` the written result is the batch
     #: polish's at any lag (docs/online.md, "Relinearisation and lag")
     lag_s: float = 15.0
+    #: the tracker's relinearisation check every this many updates, in place of ``[isam2] relinearize_skip``;
+    #: 0: none while streaming with a fixed lag (only the final iterations relinearise), ``[isam2]
+    #: relinearize_skip`` in full iSAM2. With a fixed lag the speakers' linearisation is held anyway (the
+    #: stale-linearisation re-solve moves it), and a check, every fifth update, was half the update time
+    #: while the live poses were as near the batch solution without it (docs/online.md, "Relinearisation
+    #: while streaming")
+    relinearize_skip: int = 0
     #: the status line is redrawn at most this often, s
     status_interval_s: float = 0.25
     #: the status line's speaker sigmas (iSAM2 marginals) are refreshed at most this often, s
@@ -80,6 +92,9 @@ class OnlineConfig:
             raise ConfigError(f"[online] block_size = {self.block_size}, expected at least 64 samples")
         if self.lag_s < 0:
             raise ConfigError(f"[online] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
+        if isinstance(self.relinearize_skip, bool) or self.relinearize_skip < 0:
+            raise ConfigError(f"[online] relinearize_skip = {self.relinearize_skip!r}, expected an integer >= 0 "
+                              "(0: no relinearisation while streaming with a fixed lag)")
         for name in ("status_interval_s", "sigma_interval_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[online] {name} = {getattr(self, name)!r}, expected a positive number")
@@ -167,7 +182,13 @@ class OnlineSession:
         if acfg.lag_s != Isam2Config.lag_s:
             log.warning("[isam2] lag_s = %g is the lag of fgslam run --backend isam2; the online tracker's is "
                         "[online] lag_s = %g", acfg.lag_s, ocfg.lag_s)
-        self.acfg: Isam2Config = dataclasses.replace(acfg, lag_s=ocfg.lag_s)
+        # relinearisation: [online] relinearize_skip; 0: none with a fixed lag, [isam2]'s in full iSAM2 (which has
+        # no stale-linearisation re-solve)
+        skip = ocfg.relinearize_skip or (NO_RELINEARIZATION if ocfg.lag_s > 0 else acfg.relinearize_skip)
+        if skip != acfg.relinearize_skip and acfg.relinearize_skip != Isam2Config.relinearize_skip:
+            log.warning("[isam2] relinearize_skip = %d is fgslam run --backend isam2's; the online tracker's is "
+                        "[online] relinearize_skip = %d", acfg.relinearize_skip, ocfg.relinearize_skip)
+        self.acfg: Isam2Config = dataclasses.replace(acfg, lag_s=ocfg.lag_s, relinearize_skip=skip)
         check_lag(self.acfg, ds.emission.period_s, "[online] lag_s")  # before the stream opens, not at the bootstrap
         self.ds = replace(ds, arrivals=None, odometry=None)
         self.odometry = odometry if self.gcfg.use_odometry else None
