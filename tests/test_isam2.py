@@ -205,14 +205,24 @@ def test_online_tracker_does_not_relinearise_while_streaming_with_a_fixed_lag(ds
     # [online] relinearize_skip = 0: no relinearisation check in the per-round updates (only the final
     # iterations relinearise); a positive value checks every that many updates, as [isam2]'s does
     quiet = _stream(ds40, OnlineConfig(final_polish=False))
-    assert quiet.tracking and quiet.tracker.relinearized == 0
+    assert quiet.tracking and quiet.tracker.relinearized == 0 and not quiet.tracker.params.enableRelinearization
     checked = _stream(ds40, OnlineConfig(final_polish=False, relinearize_skip=5))
-    assert checked.tracker.relinearized > 0
-    # full iSAM2 has no stale-linearisation re-solve: there [isam2] relinearize_skip applies
-    full = OnlineSession(ds40, {"isam2": QUIET, "online": OnlineConfig(lag_s=0.0)})
-    assert full.acfg.relinearize_skip == QUIET.relinearize_skip
-    with pytest.raises(ConfigError, match=r"\[online\] relinearize_skip = -1"):
-        OnlineConfig(relinearize_skip=-1)
+    assert checked.tracker.relinearized > 0 and checked.tracker.params.relinearizeSkip == 5
+    # full iSAM2 has no stale-linearisation re-solve: there [isam2] relinearize_skip applies (and no warning)
+    full = OnlineSession(ds40, {"isam2": dataclasses.replace(QUIET, relinearize_skip=3),
+                                "online": OnlineConfig(lag_s=0.0)})
+    assert full.acfg.relinearize_skip == 3
+
+
+def test_relinearize_skip_out_of_range_or_unused_is_told(ds40, caplog):
+    for bad in (-1, 2 ** 31, 2.5, True):
+        with pytest.raises(ConfigError, match=r"\[online\] relinearize_skip = "):
+            OnlineConfig(relinearize_skip=bad)
+        with pytest.raises(ConfigError, match=r"\[isam2\] relinearize_skip = "):
+            Isam2Config(relinearize_skip=bad)
+    with caplog.at_level("WARNING", logger="fgslam.online.session"):
+        OnlineSession(ds40, {"isam2": dataclasses.replace(QUIET, relinearize_skip=3), "online": OnlineConfig()})
+    assert "[isam2] relinearize_skip = 3" in caplog.text and "(none while streaming)" in caplog.text
 
 
 def test_bad_isam2_config_gets_a_clear_error():

@@ -87,7 +87,7 @@ class Isam2Config:
     relinearize_threshold_rad: float = 0.005
     relinearize_threshold_global: float = 0.005
     #: the relinearisation check runs every this many updates (each relinearisation of the speakers
-    #: re-eliminates every clique that holds them)
+    #: re-eliminates every clique that holds them); 0: none between the final iterations, which force theirs
     relinearize_skip: int = 5
     #: check only the top of the Bayes tree for relinearisation, down to where nothing exceeds the thresholds
     partial_relinearization_check: bool = True
@@ -115,8 +115,7 @@ class Isam2Config:
         for name in ("bootstrap_rounds", "final_iterations", "final_relinearizations", "segment_rounds"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"[isam2] {name} = {getattr(self, name)!r}, expected an integer >= 0")
-        if self.relinearize_skip < 1:
-            raise ConfigError(f"[isam2] relinearize_skip = {self.relinearize_skip!r}, expected an integer >= 1")
+        check_relinearize_skip(self.relinearize_skip, "[isam2]")
         for name in ("relinearize_threshold", "relinearize_threshold_rad", "relinearize_threshold_global",
                      "wildfire_threshold"):
             if not getattr(self, name) > 0:
@@ -125,6 +124,17 @@ class Isam2Config:
             raise ConfigError(f"[isam2] marginalize_every_s = {self.marginalize_every_s!r}, expected >= 0")
         if self.lag_s < 0:
             raise ConfigError(f"[isam2] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
+
+
+#: the largest ``relinearize_skip`` (GTSAM's is a C int)
+MAX_RELINEARIZE_SKIP = 2 ** 31 - 1
+
+
+def check_relinearize_skip(skip: int, section: str) -> None:
+    """Refuse a ``relinearize_skip`` that is not an integer in [0, MAX_RELINEARIZE_SKIP] (``ConfigError``)."""
+    if isinstance(skip, bool) or not isinstance(skip, int) or not 0 <= skip <= MAX_RELINEARIZE_SKIP:
+        raise ConfigError(f"{section} relinearize_skip = {skip!r}, expected an integer from 0 (no relinearisation "
+                          f"check while tracking) to {MAX_RELINEARIZE_SKIP}")
 
 
 def relinearize_thresholds(d: int, acfg: Isam2Config) -> gtsam.ISAM2ThresholdMap:
@@ -209,7 +219,9 @@ class Isam2Tracker:
         check_lag(acfg, problem.ds.emission.period_s)
         self.params = gtsam.ISAM2Params()
         self.params.setRelinearizeThreshold(relinearize_thresholds(problem.d, acfg))
-        self.params.relinearizeSkip = acfg.relinearize_skip
+        # 0: no check in the per-round updates; the final iterations force theirs (force_relinearize)
+        self.params.enableRelinearization = acfg.relinearize_skip > 0
+        self.params.relinearizeSkip = max(1, acfg.relinearize_skip)
         self.params.enablePartialRelinearizationCheck = acfg.partial_relinearization_check
         gn = gtsam.ISAM2GaussNewtonParams()
         gn.setWildfireThreshold(acfg.wildfire_threshold)
@@ -729,8 +741,8 @@ class Isam2Tracker:
         if self.lag_s <= 0:
             return 0.0
         lin = self.isam.getLinearizationPoint()
-        if lin.exists(X(0)):  # nothing marginalised yet: iSAM2 relinearises every variable as usual
-            return 0.0
+        if lin.exists(X(0)) and self.params.enableRelinearization:
+            return 0.0  # nothing marginalised yet: iSAM2 relinearises every variable as usual
         # (a speaker first heard after the first chunk left is fixed only at a later marginalisation: read each time)
         get = lin.atPoint2 if self.problem.d == 2 else lin.atPoint3
         return max((float(np.linalg.norm(self.speaker(j) - np.asarray(get(key)))) for key, j in self._globals()
@@ -877,7 +889,7 @@ class Isam2Tracker:
         iSAM2 back-substitute every clique changed since the last read, and
         every clique holds the speakers, whose change stops nothing: the whole
         window, 0.6 ms a round (iSAM2 does it anyway at each relinearisation
-        check, every ``relinearize_skip`` updates).
+        check, every ``relinearize_skip`` updates, if any).
         """
         isam = self.isam if self.lag_s <= 0 else self.isam.getISAM2()
         try:

@@ -78,8 +78,8 @@ def rotation(yaw_rad: np.ndarray, dimension: int) -> np.ndarray:
 def rotate(yaw_rad: np.ndarray, vec_m: np.ndarray, inverse: bool = False) -> np.ndarray:
     """Each row of ``vec_m`` (N, d) rotated about z by its ``yaw_rad`` (N,): R v, or R^T v with ``inverse``.
 
-    The same sums of products as ``einsum`` over :func:`rotation`'s matrices, to the bit, without building
-    them (the online session rotates a round's few offsets each round).
+    The same sums of products as ``einsum`` over :func:`rotation`'s matrices, the same values (a zero may
+    come out as -0), without building them (the online session rotates a round's few offsets each round).
     """
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     if inverse:

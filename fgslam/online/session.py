@@ -17,7 +17,8 @@ but fed one round at a time, with only the odometry recorded so far:
    rounds older than the lag are marginalised and keep their last estimate, so
    an update costs the same at any length of recording; and each round is
    linearised once, at its prediction (``[online] relinearize_skip``: no
-   relinearisation check while streaming, only in the final iterations);
+   relinearisation check while streaming; the final iterations and the batch
+   re-solves still relinearise);
 5. at the end, the batch solve of :func:`~fgslam.backend.solve.solve_batch`
    (:func:`~fgslam.backend.solve.batch_refine`: LM, with echoes through the Huber
    optimum, noise refit, LM) started from iSAM2's last estimate
@@ -42,7 +43,7 @@ import numpy as np
 
 from fgslam.backend.graph import GraphConfig, Problem
 from fgslam.backend.init import InitConfig
-from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window, check_lag
+from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window, check_lag, check_relinearize_skip
 from fgslam.backend.measurements import Columns, Rounds, build_rounds
 from fgslam.backend.solve import batch_refine, estimate_from_state, marginals, round_ordering
 from fgslam.errors import ConfigError, SolverError
@@ -55,9 +56,6 @@ log = logging.getLogger(__name__)
 
 #: odometry kept before a round's first arrival when its measurements are built, s
 ODOMETRY_MARGIN_S = 1.0
-#: ``relinearize_skip`` of no relinearisation check while streaming (iSAM2 checks every this many updates;
-#: the final iterations force theirs)
-NO_RELINEARIZATION = 2 ** 31 - 1
 
 
 @dataclass
@@ -72,11 +70,11 @@ class OnlineConfig:
     #: polish's at any lag (docs/online.md, "Relinearisation and lag")
     lag_s: float = 15.0
     #: the tracker's relinearisation check every this many updates, in place of ``[isam2] relinearize_skip``;
-    #: 0: none while streaming with a fixed lag (only the final iterations relinearise), ``[isam2]
-    #: relinearize_skip`` in full iSAM2. With a fixed lag the speakers' linearisation is held anyway (the
-    #: stale-linearisation re-solve moves it), and a check, every fifth update, was half the update time
-    #: while the live poses were as near the batch solution without it (docs/online.md, "Relinearisation
-    #: while streaming")
+    #: 0: none while streaming with a fixed lag (the final iterations and the batch re-solves -- stale
+    #: linearisation, mirror checks, re-bootstraps -- still relinearise), ``[isam2] relinearize_skip`` in full
+    #: iSAM2, which has no stale-linearisation re-solve. With a fixed lag a check, every fifth update, was
+    #: half the update time; without it the live poses moved by under 1 mm in the median on two recordings
+    #: and were nearer on echo runs (docs/online.md, "Relinearisation while streaming")
     relinearize_skip: int = 0
     #: the status line is redrawn at most this often, s
     status_interval_s: float = 0.25
@@ -92,9 +90,7 @@ class OnlineConfig:
             raise ConfigError(f"[online] block_size = {self.block_size}, expected at least 64 samples")
         if self.lag_s < 0:
             raise ConfigError(f"[online] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
-        if isinstance(self.relinearize_skip, bool) or self.relinearize_skip < 0:
-            raise ConfigError(f"[online] relinearize_skip = {self.relinearize_skip!r}, expected an integer >= 0 "
-                              "(0: no relinearisation while streaming with a fixed lag)")
+        check_relinearize_skip(self.relinearize_skip, "[online]")
         for name in ("status_interval_s", "sigma_interval_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[online] {name} = {getattr(self, name)!r}, expected a positive number")
@@ -184,10 +180,11 @@ class OnlineSession:
                         "[online] lag_s = %g", acfg.lag_s, ocfg.lag_s)
         # relinearisation: [online] relinearize_skip; 0: none with a fixed lag, [isam2]'s in full iSAM2 (which has
         # no stale-linearisation re-solve)
-        skip = ocfg.relinearize_skip or (NO_RELINEARIZATION if ocfg.lag_s > 0 else acfg.relinearize_skip)
+        skip = ocfg.relinearize_skip or (0 if ocfg.lag_s > 0 else acfg.relinearize_skip)
         if skip != acfg.relinearize_skip and acfg.relinearize_skip != Isam2Config.relinearize_skip:
             log.warning("[isam2] relinearize_skip = %d is fgslam run --backend isam2's; the online tracker's is "
-                        "[online] relinearize_skip = %d", acfg.relinearize_skip, ocfg.relinearize_skip)
+                        "[online] relinearize_skip = %d%s", acfg.relinearize_skip, ocfg.relinearize_skip,
+                        " (none while streaming)" if skip == 0 else "")
         self.acfg: Isam2Config = dataclasses.replace(acfg, lag_s=ocfg.lag_s, relinearize_skip=skip)
         check_lag(self.acfg, ds.emission.period_s, "[online] lag_s")  # before the stream opens, not at the bootstrap
         self.ds = replace(ds, arrivals=None, odometry=None)
