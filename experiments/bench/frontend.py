@@ -6,7 +6,8 @@ dataset: detection rate, median and 95th-percentile absolute range error
 (m, |t - t_true| * c) against ``groundtruth/arrivals.csv``, share of errors
 over 10 cm, and speed as multiples of real time in CPU time (``time.process_time``,
 one thread; batch includes the set-up and reading the FLAC file, streaming the set-up
-and feeding 4096-sample blocks from memory).
+and feeding 4096-sample blocks from memory; "read x" is reading the file alone, which
+batch includes and streaming does not).
 
 Simulated datasets are cached in /tmp/fgslam-bench-cache/bank-<digest of the chirp bank design>.
 
@@ -30,7 +31,7 @@ sys.path = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).re
 import numpy as np  # noqa: E402
 
 from fgslam.sim import Scenario, bank_digest, simulate  # noqa: E402
-from fgslam.tools.dataset import load_dataset  # noqa: E402
+from fgslam.tools.dataset import Arrivals, load_dataset  # noqa: E402
 from frontend.pipeline import FrontendConfig, detect, to_arrivals  # noqa: E402
 from frontend.stream import StreamingDetector  # noqa: E402
 
@@ -65,9 +66,12 @@ def score(ds, arr) -> dict:
             "over_10cm": float(np.mean(err_m > 0.10)) if len(err_m) else np.nan, "n": len(truth)}
 
 
-def stream_speed(ds, cfg: FrontendConfig, block: int = 4096) -> tuple[float, float]:
-    """(real-time factor, max |t_stream - t_batch| us) of the streaming detector fed ``block`` samples."""
+def stream_speed(ds, cfg: FrontendConfig, block: int = 4096) -> tuple[float, Arrivals, float]:
+    """Real-time factors of the streaming detector fed ``block`` samples from memory, its arrivals, and the
+    real-time factor of reading (decoding) the audio file alone."""
+    t0 = time.process_time()
     x = ds.audio.read()
+    read_x = len(x) / ds.audio.fs_hz / (time.process_time() - t0)
     t0 = time.process_time()
     det = StreamingDetector(ds, ds.audio.fs_hz, cfg)
     found = []
@@ -75,7 +79,7 @@ def stream_speed(ds, cfg: FrontendConfig, block: int = 4096) -> tuple[float, flo
         found += det.push(x[s:s + block])
     found += det.flush()
     dt = time.process_time() - t0
-    return len(x) / ds.audio.fs_hz / dt, to_arrivals(found)
+    return len(x) / ds.audio.fs_hz / dt, to_arrivals(found), read_x
 
 
 def main() -> None:
@@ -88,7 +92,7 @@ def main() -> None:
     duration_s = args.duration_s or (20.0 if args.quick else 30.0)
     cfg = FrontendConfig()
     print(f"{'spk':>3} {'RT60':>5} {'SNR':>4} {'det %':>7} {'med mm':>7} {'p95 mm':>7} {'>10cm %':>7} "
-          f"{'batch x':>8} {'stream x':>8} {'|s-b| us':>8}")
+          f"{'batch x':>8} {'stream x':>8} {'|s-b| us':>8} {'read x':>7}")
     for n in (4, 6):
         for rt in rt60s:
             for snr in snrs:
@@ -96,14 +100,14 @@ def main() -> None:
                 t0 = time.process_time()
                 arr = detect(ds, cfg, progress=False)
                 batch_x = ds.audio.duration_s / (time.process_time() - t0)
-                stream_x, arr_s = stream_speed(ds, cfg)
+                stream_x, arr_s, read_x = stream_speed(ds, cfg)
                 same = len(arr_s) == len(arr) and np.array_equal(arr_s.round, arr.round) \
                     and np.array_equal(arr_s.speaker, arr.speaker)
                 diff_us = float(np.max(np.abs(arr_s.t_s - arr.t_s))) * 1e6 if same and len(arr) else np.inf
                 s = score(ds, arr)
                 print(f"{n:>3} {rt:>5.2f} {snr:>4.0f} {100 * s['detected']:>7.2f} {1e3 * s['median_m']:>7.2f} "
                       f"{1e3 * s['p95_m']:>7.2f} {100 * s['over_10cm']:>7.2f} {batch_x:>8.0f} {stream_x:>8.0f} "
-                      f"{diff_us:>8.3f}", flush=True)
+                      f"{diff_us:>8.3f} {read_x:>7.0f}", flush=True)
     print(TARGETS)
 
 

@@ -20,6 +20,7 @@ sampled every 30 s of stream; its growth per 1000 rounds after the bootstrap.
     python experiments/bench/online.py --quick     # bundled room2d sample (30 s)
     python experiments/bench/online.py --realtime  # paced at real time (takes the recording's length)
     python experiments/bench/online.py --replay    # estimator only, on the arrivals of the last run
+    python experiments/bench/online.py --repeat 3  # three runs: the last one's table and every run's speed
     python experiments/bench/online.py --lag-s 0   # full iSAM2 instead of the fixed-lag smoother ([online] lag_s, 15 s)
     python experiments/bench/online.py --relinearize-skip 5   # a relinearisation check every 5 updates (default: none)
     python experiments/bench/online.py --block-size 4096 --lookahead-s 0.01   # other streaming settings
@@ -269,7 +270,12 @@ def main() -> None:
                     help="[frontend] lookahead_s, s ('none': whole search windows; default: the config default)")
     ap.add_argument("--replay", action="store_true",
                     help="estimator only: replay the streamed arrivals of an earlier run (or batch-detected ones)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run this many times (this machine's runs spread by several percent): the table of the "
+                         "last run, then the speed of each")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error(f"--repeat {args.repeat}: expected at least 1 run")
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
         # refused before the minute of simulation
@@ -277,8 +283,14 @@ def main() -> None:
     except FgslamError as exc:
         ap.error(str(exc))
     path = REPO / "data" / "room2d" if args.quick else long_recording()
-    result = replay(path, cfg) if args.replay else bench(path, 1.0 if args.realtime else None, cfg)
+    speeds = []
+    for _ in range(args.repeat):
+        result = replay(path, cfg) if args.replay else bench(path, 1.0 if args.realtime else None, cfg)
+        speeds.append(result["speed_x"])
     print(table(result))
+    if args.repeat > 1:
+        print(f"speed of each run (x real time): {', '.join(f'{v:.1f}' for v in speeds)}; "
+              f"median {np.median(speeds):.1f}, min {min(speeds):.1f}")
 
 
 if __name__ == "__main__":
