@@ -73,8 +73,9 @@ class OnlineConfig:
     #: 0: none while streaming with a fixed lag (the final iterations and the batch re-solves -- stale
     #: linearisation, mirror checks, re-bootstraps -- still relinearise), ``[isam2] relinearize_skip`` in full
     #: iSAM2, which has no stale-linearisation re-solve. With a fixed lag a check, every fifth update, was
-    #: half the update time; without it the live poses moved by under 1 mm in the median on two recordings
-    #: and were nearer on echo runs (docs/online.md, "Relinearisation while streaming")
+    #: half the update time; without it the live poses moved by under 1 mm in the median on the two 2D
+    #: recordings (8 mm on the 3D hall, whose p95 and max were nearer) and were nearer on echo runs
+    #: (docs/online.md, "Relinearisation while streaming")
     relinearize_skip: int = 0
     #: the status line is redrawn at most this often, s
     status_interval_s: float = 0.25
