@@ -228,6 +228,11 @@ def test_relinearize_skip_out_of_range_or_unused_is_told(ds40, caplog):
 def test_bad_isam2_config_gets_a_clear_error():
     with pytest.raises(ConfigError, match="lag_s"):
         Isam2Config(lag_s=-1.0)
+    for section in (Isam2Config, OnlineConfig):  # a NaN built in code (the config files refuse it earlier)
+        with pytest.raises(ConfigError, match="lag_s = nan"):
+            section(lag_s=float("nan"))
+    with pytest.raises(ConfigError, match="marginalize_every_s = nan"):
+        Isam2Config(marginalize_every_s=float("nan"))
     with pytest.raises(ConfigError, match="segment_rounds"):
         Isam2Config(segment_rounds=-5)
     with pytest.raises(ConfigError, match="wildfire_threshold"):

@@ -120,9 +120,9 @@ class Isam2Config:
                      "wildfire_threshold"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[isam2] {name} = {getattr(self, name)!r}, expected > 0")
-        if self.marginalize_every_s < 0:
+        if not self.marginalize_every_s >= 0:  # (NaN too)
             raise ConfigError(f"[isam2] marginalize_every_s = {self.marginalize_every_s!r}, expected >= 0")
-        if self.lag_s < 0:
+        if not self.lag_s >= 0:
             raise ConfigError(f"[isam2] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
 
 

@@ -89,7 +89,7 @@ class OnlineConfig:
     def __post_init__(self) -> None:
         if self.block_size < 64:
             raise ConfigError(f"[online] block_size = {self.block_size}, expected at least 64 samples")
-        if self.lag_s < 0:
+        if not self.lag_s >= 0:  # (NaN too)
             raise ConfigError(f"[online] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
         check_relinearize_skip(self.relinearize_skip, "[online]")
         for name in ("status_interval_s", "sigma_interval_s"):
