@@ -849,18 +849,17 @@ class Isam2Tracker:
         """One solver update (removing the factors ``remove``); the solver's indices of the factors of ``g``."""
         if self.lag_s <= 0:
             result = self.isam.update(g, v, remove)
-            self.relinearized += result.getVariablesRelinearized()
-            return list(result.getNewFactorsIndices())
-        # rounds leaving the window: keep their last estimate (they are marginalised in this update); the
-        # first round that stays is read now too, as the marginalisation disturbs its neighbour's estimate
-        t = self._stamps(slice(self.frozen, i + 1))  # (rounds before frozen have left already)
-        first_kept = self.frozen + int(np.searchsorted(t, t[-1] - self.lag_s, side="left"))
-        upto = min(first_kept + 1, i) if first_kept > self.frozen else self.frozen
-        for m in range(self.frozen, upto):
-            self.read_round(st, m)
-        self.frozen = max(self.frozen, upto)
-        self.isam.update(g, v, self._timestamps(v, i, one_round=True), remove)
-        result = self.isam.getISAM2Result()
+        else:
+            # rounds leaving the window: keep their last estimate (they are marginalised in this update); the
+            # first round that stays is read now too, as the marginalisation disturbs its neighbour's estimate
+            t = self._stamps(slice(self.frozen, i + 1))  # (rounds before frozen have left already)
+            first_kept = self.frozen + int(np.searchsorted(t, t[-1] - self.lag_s, side="left"))
+            upto = min(first_kept + 1, i) if first_kept > self.frozen else self.frozen
+            for m in range(self.frozen, upto):
+                self.read_round(st, m)
+            self.frozen = max(self.frozen, upto)
+            self.isam.update(g, v, self._timestamps(v, i, one_round=True), remove)
+            result = self.isam.getISAM2Result()
         self.relinearized += result.getVariablesRelinearized()
         return list(result.getNewFactorsIndices())
 
