@@ -11,6 +11,12 @@ measurements. Prints RMSE, median, 95th percentile, anchor error and solve time.
 
 Targets (issue 7): tag RMSE <= 0.20 m on every flight (aim 0.15 m); with 4
 anchors unknown, anchor error <= 0.3 m and tag RMSE <= 0.25 m.
+
+The full run ends with a bound on the mapping (``--no-bound`` skips it): the *true* tag
+track fixed, anchors A4..A7 fitted to the range differences by the solver's robust loss,
+started at their surveyed positions -- jointly, and each alone with the other seven at
+their surveyed positions. It reads the truth on purpose: it says how close to the survey
+any anchor map from these measurements can come, and is not a result of the solver.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import least_squares
 
 from fgslam.backend.pairwise import PairwiseConfig, solve_pairwise
 from fgslam.tools.dataset import load_dataset
@@ -133,11 +140,58 @@ def factor_timing(ds, cfg: PairwiseConfig) -> None:
     timed(graph, vals, "range-pair (C++)", 2 * len(prob.m))
 
 
+def anchor_bound(ds, cfg: PairwiseConfig) -> dict:
+    """The anchor map these range differences prefer when the tag track is known exactly (the truth).
+
+    The measurements touching a position-less anchor, on the scored (flight) part, with the
+    tag at its true position interpolated to each measurement; the other anchors at their
+    surveyed positions. Cauchy loss at the solver's threshold (``sigma_m * loss_scale``).
+
+    Returns
+    -------
+    dict
+        ``ids`` (U,) the mapped anchors; ``joint_m`` (U,) their distances to the survey, m, fitted
+        together; ``alone_m`` (U,) each fitted alone; ``cost_survey``, ``cost_fit``: the robust cost
+        of the joint fit's measurements at the surveyed and at the fitted positions.
+    """
+    ids = [s.id for s in ds.speakers]
+    unknown = [i for i, s in enumerate(ds.speakers) if s.position is None]
+    survey = np.array([ds.truth.speakers[i] for i in ids], dtype=float)
+    td, gt = ds.tdoa, ds.truth.trajectory
+    mask = scoring_mask(ds, td.t_s)
+    use = np.isin(td.speaker_a, unknown) | np.isin(td.speaker_b, unknown)
+    use &= True if mask is None else mask
+    a, b, m = td.speaker_a[use], td.speaker_b[use], td.range_diff_m[use]
+    tag = np.stack([np.interp(td.t_s[use], gt.t_s, gt.position_m[:, k]) for k in range(3)], axis=1)
+    scale = cfg.sigma_m * cfg.loss_scale
+
+    def residual(x: np.ndarray, which: list[int]) -> np.ndarray:
+        an = survey.copy()
+        an[which] = x.reshape(-1, 3)
+        return np.linalg.norm(tag - an[b], axis=1) - np.linalg.norm(tag - an[a], axis=1) - m
+
+    def fit(which: list[int]) -> np.ndarray:
+        sol = least_squares(residual, survey[which].ravel(), args=(which,), loss="cauchy", f_scale=scale)
+        return sol.x.reshape(-1, 3)
+
+    def cost(r: np.ndarray) -> float:  # scipy's Cauchy rho, summed
+        return float(0.5 * scale ** 2 * np.sum(np.log1p((r / scale) ** 2)))
+
+    joint = fit(unknown)
+    return {"ids": [ids[i] for i in unknown],
+            "joint_m": np.linalg.norm(joint - survey[unknown], axis=1),
+            "alone_m": np.array([np.linalg.norm(fit([i])[0] - survey[i]) for i in unknown]),
+            "cost_survey": cost(residual(survey[unknown].ravel(), unknown)),
+            "cost_fit": cost(residual(joint.ravel(), unknown))}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one flight (0425-traj2), batch only")
     parser.add_argument("--factors", action="store_true",
                         help="also time the factor designs (stacked / per-measurement / C++ range pair) on 0425-traj2")
+    parser.add_argument("--no-bound", action="store_true",
+                        help="skip the mapping bound (true track fixed, A4..A7 fitted; reads the truth)")
     parser.add_argument("--data", type=Path, default=DATA, help="folder of the UTIL flights (default: %(default)s)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -175,6 +229,17 @@ def main(argv: list[str] | None = None) -> int:
             import_util(args.data / "0425-traj2.csv", args.data / "anchors_0425.npz", out)
             print("\nfactor designs, 0425-traj2, one Gauss-Newton iteration:")
             factor_timing(load_dataset(out), cfg)
+        if not (args.quick or args.no_bound):
+            print("\nmapping bound: the TRUE track fixed, A4..A7 fitted to the range differences (reads the truth; "
+                  "not a result):")
+            print(f"{'flight':<12} {'fit':<6} " + " ".join(f"{i:>6}" for i in ("A4", "A5", "A6", "A7"))
+                  + f" {'worst_m':>8} {'cost at survey / fit':>21}")
+            for flight in flights:
+                bound = anchor_bound(load_dataset(Path(tmp) / f"{flight}-{len(UNKNOWN)}"), cfg)
+                for fit, err in (("joint", bound["joint_m"]), ("alone", bound["alone_m"])):
+                    costs = f"{bound['cost_survey']:10.1f} / {bound['cost_fit']:8.1f}" if fit == "joint" else ""
+                    print(f"{flight:<12} {fit:<6} " + " ".join(f"{e:6.2f}" for e in err)
+                          + f" {err.max():8.2f} {costs:>21}")
     for name, _, _, _ in cases:
         r = [row for _, n, row in rows if n == name]
         print(f"{'all':<12} {name:<9} max rmse {max(x['rmse'] for x in r):.3f}, "
