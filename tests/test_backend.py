@@ -20,6 +20,9 @@ Tolerances (physical units):
   relative-decrease test alone (1e-3) stops further than that short (measured 3.5 mm on both cases; 1-6 cm from
   audio). Seeds 3 and 5: with each round started at the better of its fit and its prediction under the graph's
   kernel the former seed 6 starts closer (1.5 mm short instead of 2.9 mm) and no longer shows the difference.
+- a 0.25 s emission period without odometry, 10 % echoes: trajectory RMSE < ``LONG_PERIOD_RMSE_M`` = 3 cm
+  (measured 1.87 cm; 6.04 cm when the rounds after the window were propagated in blocks of 20 rounds = 5 s);
+- a Huber detour that ends at a worse optimum is not kept: the result equals the solve without the detour exactly.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import gtsam
 import numpy as np
 import pytest
 
+import fgslam.backend.graph as graph_module
 from fgslam.backend.graph import GraphConfig, Problem, State, position_sigma_m
 from fgslam.backend.init import align_yaw, line_ransac, refine_ring, ring_search
 from fgslam.backend.measurements import build_rounds
@@ -46,6 +50,7 @@ EXACT_M = 1e-3
 LATENCY_TOL_S = 15e-6
 DRIFT_TOL_PPM = 0.5
 ROBUST_TOL_M = 0.02
+LONG_PERIOD_RMSE_M = 0.03
 CONVERGED_TOL_M = 1.5e-3
 
 NOISE_FREE = dict(arrival_sigma_s=0.0, odo_scale_error=0.0, odo_heading_rw_rad_per_sqrt_m=0.0,
@@ -152,6 +157,32 @@ def test_echo_outliers_and_dropouts():
         assert est.info["outlier_fraction"] > 0.03
         if solver is solve_batch:  # echoes: the batch passes through the Huber optimum
             assert est.info["huber_detour"]
+
+
+def test_long_period_without_odometry():
+    """Rounds after the init window are propagated in blocks of at most ``[init] block_s`` (2 s), not 20 rounds:
+    with a 0.25 s period 20 rounds of constant-velocity prediction left stretches of the track off."""
+    ds, _ = make_dataset(SyntheticConfig(seed=3, duration_s=75.0, period_s=0.25, odometry=False, n_speakers=5,
+                                         known_speakers=3, room_m=(6.0, 4.5, 3.0), arrival_sigma_s=30e-6,
+                                         outlier_rate=0.1))
+    est = solve_batch(ds, {})
+    assert compute_metrics(ds, est)["trajectory"]["rmse_m"] < LONG_PERIOD_RMSE_M
+
+
+@pytest.mark.parametrize("solver", [solve_batch, solve_isam2])
+def test_huber_detour_ran_off_is_not_kept(solver, monkeypatch):
+    """A detour whose end costs more under the configured kernel than the start is dropped: here every detour
+    counts as a rise (negative limit), so the result must equal the run that never takes it."""
+    ds, _ = make_dataset(SyntheticConfig(seed=6, outlier_rate=0.05, duration_s=20.0, start_prior_sigma_m=0.005))
+    monkeypatch.setattr(graph_module, "DETOUR_MAX_COST_RISE", -1.0)
+    rejected = solver(ds, QUIET)
+    assert rejected.info["huber_detour_rejected"]
+    monkeypatch.setattr(Problem, "huber_detour", lambda self, st, n=None: False)
+    plain = solver(ds, QUIET)
+    assert not plain.info.get("huber_detour") and not plain.info["huber_detour_rejected"]
+    np.testing.assert_array_equal(rejected.position_m, plain.position_m)
+    for s in plain.speakers:
+        np.testing.assert_array_equal(rejected.speakers[s], plain.speakers[s])
 
 
 @pytest.mark.parametrize("sigma_s", [10e-6, 30e-6])

@@ -79,6 +79,7 @@ class Case:
     odometry: bool = True
     known_speakers: int = 1
     seed: int = 1
+    period_s: float = 0.1  # emission period (the simulator's default)
 
 
 CASES = [
@@ -99,12 +100,12 @@ def dataset(case: Case, duration_s: float):
     from fgslam.sim import Scenario, simulate
     from frontend.pipeline import detect
 
-    path = CACHE / f"be_{case.name}_d{duration_s:g}_s{case.seed}"
+    path = CACHE / f"be_{case.name}_d{duration_s:g}_s{case.seed}{'' if case.period_s == 0.1 else f'_p{case.period_s:g}'}"
     if not (path / "dataset.toml").is_file():
         room = [8.0, 6.0, 3.0] if case.dimension == 3 else [6.0, 4.5, 3.0]
         sc = Scenario(seed=case.seed, dimension=case.dimension, rt60_s=case.rt60_s, snr_db=case.snr_db,
                       speakers=case.speakers, room_m=room, duration_s=duration_s, latency_ms=case.latency_ms,
-                      odometry=case.odometry, known_speakers=case.known_speakers)
+                      odometry=case.odometry, known_speakers=case.known_speakers, period_s=case.period_s)
         simulate(sc, path, progress=False)
     ds = load_dataset(path)
     arrivals = path / "frontend_arrivals" / ARRIVALS
@@ -236,17 +237,28 @@ def main() -> None:
                          "0 = full iSAM2)")
     ap.add_argument("--seeds", type=_seeds, default=None,
                     help="comma-separated simulation seeds, each case run on each (default 1,2,3; --quick: 1)")
+    ap.add_argument("--cases", type=lambda t: t.split(","), default=None,
+                    help="comma-separated case names (default: all; see CASES)")
+    ap.add_argument("--period-s", type=float, default=0.1,
+                    help="emission period of the simulated recordings (default %(default)g s; docs/frontend.md, "
+                         "'Echoes of earlier rounds')")
     ap.add_argument("--truth-arrivals", action="store_true",
                     help="diagnostic: feed the backend groundtruth/arrivals.csv instead of the frontend's output "
                          "(not an end-to-end result)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     CACHE.mkdir(parents=True, exist_ok=True)
-    cases = [c for c in CASES if (not args.quick or c.name in QUICK) and not args.no_cases]
+    unknown = sorted(set(args.cases or []) - {c.name for c in CASES})
+    if unknown:
+        ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected names from: "
+                 f"{', '.join(c.name for c in CASES)}")
+    cases = [replace(c, period_s=args.period_s) for c in CASES
+             if (not args.quick or c.name in QUICK) and not args.no_cases and (not args.cases or c.name in args.cases)]
     source = "ground-truth arrivals (diagnostic)" if args.truth_arrivals else "end to end from audio"
     if cases:
         mode = "full iSAM2" if args.isam2_lag_s <= 0 else f"iSAM2 lag {args.isam2_lag_s:g} s"
-        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings, {mode}); {TARGETS}\n"
+        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings, emission period {args.period_s:g} s, "
+              f"{mode}); {TARGETS}\n"
               "re-solves = batch re-solves inside iSAM2 at finish (fixed lag, stale linearisation or a noise refit "
               "after rounds were marginalised) + re-bootstraps after a failed update + mirror-check solves "
               "(a flat path, docs/backend.md)\n")
@@ -260,7 +272,7 @@ def main() -> None:
         r = run_case(replace(case, seed=seed), args.duration_s, args.truth_arrivals, args.isam2_lag_s)
         r["case"] = f"{case.name} s{seed}"
         results.append((case, r))
-        u = r["upd"]
+        u = {k: r["upd"].get(k, float("nan")) for k in ("median", "p95", "max")}  # nan: bootstrap only, no updates
         print(f"{r['case']:<32}{r['spk_med'] * 100:>7.2f}cm{r['spk_max'] * 100:>7.2f}cm{r['rmse'] * 100:>6.2f}cm"
               f"{r['rmse_al'] * 100:>7.2f}cm{r['i_spk_max'] * 100:>6.2f}cm{r['i_rmse'] * 100:>7.2f}cm"
               f"{r['diff'] * 100:>6.2f}cm{r['batch_s']:>7.2f}s{u['median']:>7.2f}ms{u['p95']:>7.2f}{u['max']:>7.1f}"

@@ -38,16 +38,18 @@ from frontend.stream import StreamingDetector  # noqa: E402
 #: one folder per chirp-bank design, so a changed design is simulated anew
 CACHE = Path("/tmp/fgslam-bench-cache") / f"bank-{bank_digest()}"
 ROOMS = {4: [6.0, 4.5, 3.0], 6: [8.0, 6.0, 3.0]}
+PERIOD_S = Scenario.period_s  #: the simulator's emission period (0.1 s); --period-s for others
 TARGETS = "targets (RT60 <= 0.5 s, SNR >= 5 dB): detection >= 99 %, median <= 5 mm, p95 <= 2 cm, >10 cm <= 0.5 %"
 
 
-def dataset(rt60_s: float, snr_db: float, n_speakers: int, duration_s: float, seed: int) -> Path:
+def dataset(rt60_s: float, snr_db: float, n_speakers: int, duration_s: float, seed: int,
+            period_s: float = PERIOD_S) -> Path:
     """The cached simulated dataset for one grid cell (simulated on first use)."""
     name = f"fe_rt{rt60_s:g}_snr{snr_db:g}_n{n_speakers}_d{duration_s:g}_s{seed}"
-    path = CACHE / name
+    path = CACHE / (name if period_s == PERIOD_S else f"{name}_p{period_s:g}")
     if not (path / "dataset.toml").is_file():
         sc = Scenario(seed=seed, rt60_s=rt60_s, snr_db=snr_db, speakers=n_speakers, room_m=ROOMS[n_speakers],
-                      duration_s=duration_s, latency_ms=1.0)
+                      duration_s=duration_s, latency_ms=1.0, period_s=period_s)
         simulate(sc, path, progress=False)
     return path
 
@@ -87,16 +89,21 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="small subset (RT60 0.3/0.5, SNR 5 dB, 20 s)")
     ap.add_argument("--duration-s", type=float, default=None, help="recording length (default 30, quick 20)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--period-s", type=float, default=PERIOD_S,
+                    help="emission period of the simulated recordings (default %(default)g s); with a period "
+                         "short against RT60 the previous rounds' echoes of the same chirps limit the timing "
+                         "(docs/frontend.md, 'Echoes of earlier rounds')")
     args = ap.parse_args()
     rt60s, snrs = ((0.3, 0.5), (5.0,)) if args.quick else ((0.15, 0.3, 0.5), (20.0, 10.0, 5.0, 0.0))
     duration_s = args.duration_s or (20.0 if args.quick else 30.0)
     cfg = FrontendConfig()
+    print(f"{duration_s:g} s recordings, emission period {args.period_s:g} s, seed {args.seed}")
     print(f"{'spk':>3} {'RT60':>5} {'SNR':>4} {'det %':>7} {'med mm':>7} {'p95 mm':>7} {'>10cm %':>7} "
           f"{'batch x':>8} {'stream x':>8} {'|s-b| us':>8} {'read x':>7}")
     for n in (4, 6):
         for rt in rt60s:
             for snr in snrs:
-                ds = load_dataset(dataset(rt, snr, n, duration_s, args.seed))
+                ds = load_dataset(dataset(rt, snr, n, duration_s, args.seed, args.period_s))
                 t0 = time.process_time()
                 arr = detect(ds, cfg, progress=False)
                 batch_x = ds.audio.duration_s / (time.process_time() - t0)

@@ -45,6 +45,11 @@ LINK_SIGMA_M = 1e-5  #: sigma of the exact link C = B + D, m
 #: OUTLIER_SIGMAS of their speaker's robust sigma after the first solve (echoes; Gaussian noise leaves ~1e-6);
 #: the iSAM2 finish decides it at its own estimate, so near the threshold one solver may detour and not the other
 HUBER_DETOUR_SHARE = 1e-3
+#: the Huber detour's result is kept only when the configured kernel's cost there is at most this much (relative)
+#: above its cost before: near-tie optima differ by ~0.1 %, which the detour may trade to make the solvers agree;
+#: a larger rise means the Huber stage ran off (far echoes pulled speakers metres away) and the solve
+#: before it is kept (docs/backend.md, "Solvers")
+DETOUR_MAX_COST_RISE = 0.01
 OUTLIER_SIGMAS = 5.0
 #: reweighting passes for the late-side kernel (``late_robust_k``) after the first noise refit; each pass
 #: solves again (batch: LM; iSAM2: at the end, the window's arrival factors replaced)
@@ -54,6 +59,16 @@ LATE_PASSES = 1
 LATE_TAIL = 3.0
 LATE_RATIO = 1.5
 LATE_EXCESS = 0.005
+
+
+def detour_ran_off(error_before: float, error_after: float) -> bool:
+    """Did the Huber detour end at a worse optimum of the configured kernel (by more than
+    ``DETOUR_MAX_COST_RISE``)? Then the solve before it is kept (and a message logged)."""
+    ran_off = error_after > error_before * (1.0 + DETOUR_MAX_COST_RISE)
+    if ran_off:
+        log.info("the Huber detour ended at a worse optimum (cost %.1f against %.1f): kept the solve before it",
+                 error_after, error_before)
+    return ran_off
 
 
 def insert_double(values: gtsam.Values, key: int, x: float) -> None:

@@ -45,12 +45,16 @@ class InitConfig:
     grid_step_m: float = 0.1
     search_margin_m: float = 3.0
     max_search_rounds: int = 100
+    #: rounds after the window are located in blocks predicted from the round before, of this many rounds ...
     block_rounds: int = 20
+    #: ... spanning at most this long: without odometry the prediction is constant velocity, and over longer
+    #: spans it left a block metres off and the rest of the track with it (a 0.25 s period, 20 rounds)
+    block_s: float = 2.0
 
     def __post_init__(self) -> None:
         if self.window_rounds < 10:
             raise ConfigError(f"[init] window_rounds = {self.window_rounds}, expected at least 10")
-        for name in ("grid_step_m", "search_margin_m", "min_path_m"):
+        for name in ("grid_step_m", "search_margin_m", "min_path_m", "block_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[init] {name} = {getattr(self, name)!r}, expected a positive number")
         if self.max_search_rounds < 10 or self.block_rounds < 1:
@@ -602,16 +606,23 @@ def propagate(problem: Problem, st: State, n0: int, icfg: InitConfig, n1: int | 
     """Initial values for rounds n0..n1 (default: all) from the solved first ``n0`` rounds, block by block."""
     K = len(problem.rounds) if n1 is None else n1
     st = st.copy()
-    for i0 in range(n0, K, icfg.block_rounds):
-        _localize_block(problem, st, np.arange(i0, min(K, i0 + icfg.block_rounds)), i0 - 1)
+    n = block_size(problem, icfg)
+    for i0 in range(n0, K, n):
+        _localize_block(problem, st, np.arange(i0, min(K, i0 + n)), i0 - 1)
     return st
+
+
+def block_size(problem: Problem, icfg: InitConfig) -> int:
+    """Rounds per propagated block: ``block_rounds``, at most ``block_s`` of emission periods (at least 1)."""
+    return max(1, min(icfg.block_rounds, int(icfg.block_s / problem.ds.emission.period_s + 1e-9)))
 
 
 def propagate_back(problem: Problem, st: State, n0: int, icfg: InitConfig) -> State:
     """Initial values for rounds 0..n0-1 from the solved rounds from ``n0`` on, block by block backwards."""
     st = st.copy()
-    for i1 in range(n0, 0, -icfg.block_rounds):
-        _localize_block(problem, st, np.arange(max(0, i1 - icfg.block_rounds), i1), i1)
+    n = block_size(problem, icfg)
+    for i1 in range(n0, 0, -n):
+        _localize_block(problem, st, np.arange(max(0, i1 - n), i1), i1)
     return st
 
 

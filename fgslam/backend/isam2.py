@@ -36,7 +36,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, D, L, S, X
 
-from fgslam.backend.graph import LATE_PASSES, GraphConfig, Problem, State, insert_double, position_sigma_m
+from fgslam.backend.graph import (LATE_PASSES, GraphConfig, Problem, State, detour_ran_off, insert_double,
+                                  position_sigma_m)
 from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
 from fgslam.backend.measurements import Columns
 from fgslam.backend.mirror import EXPLORE_CONVERGED_M, resolve_mirrors, warn_ambiguous
@@ -242,6 +243,7 @@ class Isam2Tracker:
         #: fixed lag, while tracking: the round of the next stale-linearisation check, and the rounds between checks
         self._stale_next, self._stale_every = 0, STALE_CHECK_ROUNDS
         self.final_huber_passes = 0  # finish: batch re-solves through the Huber optimum (:meth:`_huber_detour`)
+        self.huber_detour_rejected = 0  # ... and those that ended at a worse optimum (not kept)
         #: model refits at finish that changed the model (:meth:`refit_noise`; without odometry the first,
         #: the within-round motion from the track, always counts)
         self.refit_passes = 0
@@ -520,8 +522,13 @@ class Isam2Tracker:
         """
         cur = self.current(self.st, n)
         self.final_huber_passes += 1
-        cur = self._solve_all(cur, n, "iSAM2 finish (Huber)", graph=self.problem.batch_graph(self.frame, n, huber=True))
-        self._resolve_all(cur, n)
+        huber = self._solve_all(cur, n, "iSAM2 finish (Huber)", graph=self.problem.batch_graph(self.frame, n, huber=True))
+        back = self._solve_all(huber, n, "iSAM2 re-solve")
+        # (kept only when it is not a worse optimum than the estimate before it, as in the batch)
+        if detour_ran_off(self.graph_all.error(cur), self.graph_all.error(back)):
+            self.huber_detour_rejected += 1
+            return
+        self._restart(back, n)
 
     def _detour_due(self, n: int) -> bool:
         """Does the finish take the Huber detour (:meth:`_huber_detour`) at the current estimate? Never once
@@ -956,7 +963,7 @@ class Isam2Tracker:
                 "bootstrap_rounds": self.bootstrap_rounds, "rebootstraps": self.rebootstraps,
                 "noise_refit_passes": self.refit_passes, "final_resolves": self.final_resolves,
                 "tracking_resolves": self.tracking_resolves, "relinearized_variables": self.relinearized,
-                "final_huber_passes": self.final_huber_passes,
+                "final_huber_passes": self.final_huber_passes, "huber_detour_rejected": self.huber_detour_rejected,
                 "final_iterations": self.final_iterations_run, "final_lm": self.final_lm,
                 "mirror_moves": self.mirror_moves, "mirror_resolves": self.mirror_resolves, **self.mirror_info,
                 **update_stats(self.update_ms),

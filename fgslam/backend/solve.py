@@ -17,7 +17,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from tqdm import tqdm
 
-from fgslam.backend.graph import OUTLIER_SIGMAS, GraphConfig, Problem, State, position_sigma_m
+from fgslam.backend.graph import OUTLIER_SIGMAS, GraphConfig, Problem, State, detour_ran_off, position_sigma_m
 from fgslam.backend.init import InitConfig, initialize_window, propagate
 from fgslam.backend.isam2 import (CONVERGED_M, Isam2Config, Isam2Tracker, bootstrap_window, refit_model,
                                   refit_passes)
@@ -165,9 +165,13 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         tb = time.perf_counter()
         huber = problem.batch_graph(frame, K, huber=True)
         t_build += time.perf_counter() - tb
+        before, final_before, error_before = result, final, graph.error(result)
         result, _ = again(huber, result)
         result, final = again(graph, result)
+        if detour_ran_off(error_before, graph.error(result)):
+            result, final, info["error_final"] = before, final_before, error_before
     info["huber_detour"] = detour
+    info["huber_detour_rejected"] = bool(detour) and result is before
     for p in range(first, refit_passes(problem)):
         if not refit(p):
             break

@@ -49,7 +49,8 @@ def add_parser(sub) -> None:
             base = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
             kw["type"] = base[0]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        kw["help"] += f" (default: {default})"
+        if "(default:" not in kw["help"]:  # (a field may say what its None means)
+            kw["help"] += f" (default: {default})"
         p.add_argument(_flag(f.name), **kw)
     p.set_defaults(func=run)
 
