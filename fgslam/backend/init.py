@@ -614,7 +614,7 @@ def propagate(problem: Problem, st: State, n0: int, icfg: InitConfig, n1: int | 
 
 def block_size(problem: Problem, icfg: InitConfig) -> int:
     """Rounds per propagated block: ``block_rounds``, at most ``block_s`` of emission periods (at least 1)."""
-    return max(1, min(icfg.block_rounds, int(icfg.block_s / problem.ds.emission.period_s + 1e-9)))
+    return max(1, int(min(icfg.block_rounds, icfg.block_s / problem.ds.emission.period_s + 1e-9)))
 
 
 def propagate_back(problem: Problem, st: State, n0: int, icfg: InitConfig) -> State:
