@@ -40,6 +40,10 @@ def config_sections() -> dict[str, type]:
             "online": OnlineConfig}
 
 
+#: the table of a written config.toml that records the run (backend, dataset); skipped when read back
+RECORD_SECTION = "run"
+
+
 def load_run_config(config: dict | str | Path | None, where: str = "config") -> dict[str, Any]:
     """The typed sections of a run configuration: a TOML file, a parsed document, already typed
     sections (missing ones get their defaults), or None for defaults."""
@@ -47,7 +51,10 @@ def load_run_config(config: dict | str | Path | None, where: str = "config") -> 
         return {name: config.get(name) or cls() for name, cls in config_sections().items()}
     if isinstance(config, (str, Path)):
         where, config = str(config), read_toml(config)
-    return load_sections(config or {}, config_sections(), where)
+    # a run's own config.toml records the run ([run]: backend, dataset) beside the sections: not a setting,
+    # so that file can be passed back with --config
+    config = {k: v for k, v in (config or {}).items() if k != RECORD_SECTION}
+    return load_sections(config, config_sections(), where)
 
 
 def _factor_graph(solver: str) -> Callable[[Dataset, dict, Path, bool], Estimate]:
@@ -99,7 +106,7 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
 
         check_lag(sections["isam2"], ds.emission.period_s)  # before the frontend, not after it
     out_dir = Path(out_dir)
-    with output_dir(out_dir):  # a failed run leaves no folder of its own behind
+    with output_dir(out_dir, ds.root):  # a failed run leaves no folder of its own behind
         runtime: dict[str, float] = {}
         t_start = time.perf_counter()
 
@@ -122,6 +129,6 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
         # 4. results
         if detected:  # written with the results, so a failed run leaves no partial folder behind
             save_arrivals(ds.arrivals, ds.speaker_ids, out_dir / ARRIVALS)
-        effective = {"run": {"backend": backend, "dataset": str(ds.root or ds.name)}, **sections}
+        effective = {RECORD_SECTION: {"backend": backend, "dataset": str(ds.root or ds.name)}, **sections}
         return write_results(out_dir, ds, est, sections_to_toml(effective), runtime,
                              metrics_mask=scoring_mask(ds, est.t_s))

@@ -101,6 +101,25 @@ class FrontendConfig:
     block_size: int = 1 << 16
 
     def __post_init__(self) -> None:
+        # times and speeds that must be positive, counts that must be at least 1 (or 0 where 0 means off)
+        for name in ("floor_window_s", "track_halfwidth_s", "late_gate_s", "first_path_window_s", "search_half_width_s",
+                     "max_spread_s", "max_speed_mps"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected a positive number")
+        for name in ("late_gate_growth_s", "search_growth_s", "crosstalk_weight"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected a number >= 0")
+        for name, low in (("multipath_max_paths", 1), ("acquisition_periods", 1), ("lost_after_rounds", 1),
+                          ("jump_confirm_rounds", 0), ("crosstalk_iterations", 0), ("clean_paths", 0),
+                          ("nfft", 256), ("block_size", 64)):
+            if getattr(self, name) < low:
+                raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected at least {low}")
+        for name, lo, hi, low_open in (("alpha", 0.0, 1.0, True), ("beta", 0.0, 1.0, False),
+                                       ("clip_level", 0.0, 1.0, True), ("max_clipped_fraction", 0.0, 1.0, False)):
+            value = getattr(self, name)
+            if not ((lo < value) if low_open else (lo <= value)) or not value <= hi:
+                raise ConfigError(f"[frontend] {name} = {value!r}, expected a number in "
+                                  f"{'(' if low_open else '['}{lo:g}, {hi:g}]")
         if not self.oversample >= 1.0:
             raise ConfigError(f"[frontend] oversample = {self.oversample!r}, expected >= 1 (the decimated "
                               "baseband rate over the widest chirp band)")

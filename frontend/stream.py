@@ -51,6 +51,8 @@ log = logging.getLogger(__name__)
 
 #: arrivals more than this far below the loudest recent one are not believed (noise-free input), dB
 DYNAMIC_RANGE_DB = 80.0
+#: shortest chirp the detector takes, samples (shorter ones have no band to filter: an IndexError deep inside)
+MIN_CHIRP_SAMPLES = 16
 
 
 def _median_of(values: list[float]) -> float:
@@ -93,6 +95,10 @@ class StreamingDetector:
             if source.emission is None:
                 raise AudioError("dataset.toml: missing table [emission], required to detect arrivals")
             chirps = [waveform(s.chirp, fs_hz, source.root) for s in source.speakers]
+            for spk, c in zip(source.speakers, chirps):
+                if len(c) < MIN_CHIRP_SAMPLES:
+                    raise AudioError(f"dataset.toml: speaker '{spk.id}': chirp of {len(c)} samples at {fs_hz:g} Hz, "
+                                     f"expected at least {MIN_CHIRP_SAMPLES} (a matched filter needs a waveform)")
             period_s, first_s = source.emission.period_s, source.emission.first_s
             speed_of_sound_mps = source.speed_of_sound_mps
         else:

@@ -65,6 +65,20 @@ def test_scenario_file_and_flags(tmp_path):
      "[online].lag_s = nan, expected a finite number"),
     (["run", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "frontend.oversample=0.5"],
      "[frontend] oversample = 0.5, expected >= 1"),
+    # a block of 0 samples used to hang the detector, -1 to crash it
+    (["run", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "frontend.block_size=0"],
+     "[frontend] block_size = 0, expected at least 64"),
+    (["run", str(DATA / "room2d"), "--backend", "pf", "--out", "/nonexistent/out", "--set", "pf.seed=-1"],
+     "[pf] seed = -1, expected an integer >= 0"),
+    # output paths: an empty one (the current folder), a file, below a file, the dataset's own folder
+    (["run", str(DATA / "room2d"), "--out", ""], "expected a path"),
+    (["run", str(DATA / "room2d"), "--out", str(DATA / "room2d" / "dataset.toml")], "exists and is not a folder"),
+    (["run", str(DATA / "room2d"), "--out", str(DATA / "room2d" / "dataset.toml" / "sub")], "Not a directory"),
+    (["run", str(DATA / "room2d"), "--out", str(DATA / "room2d")], "is the dataset's own folder"),
+    (["detect", str(DATA / "room2d"), "--out", str(DATA / "room2d")], "is a folder, expected a CSV file name"),
+    (["sweep", "x.toml", "--workers", "0"], "expected a positive number of workers"),
+    (["simulate", "/nonexistent/x", "--dimension", "2", "--speaker-positions", "1,1,1", "2,2,1.2", "3,3,1.2",
+      "4,1,1.2"], "in 2D every speaker is at height_m = 1.2"),
 ])
 def test_bad_input_one_line_exit_2(args, expected):
     res = run_cli(*args)
@@ -101,3 +115,26 @@ def test_failed_run_leaves_no_output_folder(tmp_path, capsys):
     assert main(["-q", "run", str(DATA / "room2d"), "--backend", "isam2", "--out", str(kept),
                  "--set", "isam2.lag_s=0.1"]) == 2
     assert [p.name for p in kept.iterdir()] == ["note.txt"]  # a folder that existed is left as it was
+
+
+def test_run_config_is_reusable(tmp_path, capsys):
+    """A run's own config.toml (with its [run] record) is a valid --config, for run and detect alike;
+    an unknown section is refused by both."""
+    from fgslam.backend.synthetic import SyntheticConfig, make_dataset
+    from fgslam.tools.dataset import save_dataset
+
+    ds, _ = make_dataset(SyntheticConfig(seed=2, duration_s=8.0))
+    save_dataset(ds, tmp_path / "ds")
+    first, again = tmp_path / "first", tmp_path / "again"
+    assert main(["-q", "run", str(tmp_path / "ds"), "--out", str(first), "--set", "graph.range_sigma_m=0.004"]) == 0
+    assert "[run]" in (first / "config.toml").read_text()
+    assert main(["-q", "run", str(tmp_path / "ds"), "--out", str(again), "--config", str(first / "config.toml")]) == 0
+    assert (again / "trajectory.tum").read_text() == (first / "trajectory.tum").read_text()
+    assert "range_sigma_m = 0.004" in (again / "config.toml").read_text()
+    bogus = tmp_path / "bogus.toml"
+    bogus.write_text("[bogus]\nx = 1\n")
+    capsys.readouterr()
+    for cmd in (["run", str(tmp_path / "ds"), "--out", str(tmp_path / "o")], ["detect", str(DATA / "room2d"),
+                                                                           "--out", str(tmp_path / "a.csv")]):
+        assert main(["-q", *cmd, "--config", str(bogus)]) == 2
+        assert f"{bogus}: unknown section [bogus]" in capsys.readouterr().err

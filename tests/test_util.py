@@ -171,6 +171,34 @@ def test_cli_import_util(util_files, tmp_path, capsys):
                  "--unknown-anchors", "4,x"]) == 2
 
 
+def test_overwrite_replaces_only_a_dataset(util_files, tmp_path, monkeypatch, capsys):
+    """--overwrite replaces a dataset folder; it refuses (and leaves alone) any other folder, a file, the
+    current folder; a truncated .npz and a non-finite lever arm are one-line errors."""
+    csv, npz, _ = util_files
+    args = ["import", "util", str(csv), "--anchors", str(npz), "--overwrite", "--out"]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("precious")
+    assert main([*args, str(mine)]) == 2
+    assert (mine / "notes.txt").read_text() == "precious"
+    ds_dir = tmp_path / "ds"
+    assert main([*args, str(ds_dir)]) == 0
+    (ds_dir / "extra.txt").write_text("old")
+    assert main([*args, str(ds_dir)]) == 0  # a dataset folder is replaced as a whole
+    assert (ds_dir / "dataset.toml").is_file() and not (ds_dir / "extra.txt").exists()
+    monkeypatch.chdir(ds_dir)
+    assert main([*args, "."]) == 2
+    assert "is the current folder" in capsys.readouterr().err
+    assert (ds_dir / "dataset.toml").is_file()
+    truncated = tmp_path / "t.npz"
+    truncated.write_bytes(npz.read_bytes()[:100])
+    assert main(["import", "util", str(csv), "--anchors", str(truncated), "--out", str(tmp_path / "t")]) == 2
+    assert main(["import", "util", str(csv), "--anchors", str(npz), "--out", str(tmp_path / "n"),
+                 "--lever-arm-m=nan,0,0"]) == 2
+    err = capsys.readouterr().err
+    assert "unreadable .npz" in err and "expected 3 finite numbers" in err
+
+
 # --------------------------------------------------------------------------- real flights
 def _real(flight: str, tmp_path: Path, unknown=()):
     if not SHARED.is_dir():

@@ -142,8 +142,9 @@ class GraphConfig:
         if self.motion_model not in ("constant_velocity", "random_walk"):
             raise ConfigError(f"[graph] motion_model = {self.motion_model!r}, expected 'constant_velocity' or "
                               "'random_walk'")
-        if self.max_iterations < 1 or self.min_speaker_arrivals < 1:
-            raise ConfigError("[graph] max_iterations and min_speaker_arrivals must be at least 1")
+        for name in ("max_iterations", "min_speaker_arrivals"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"[graph] {name} = {getattr(self, name)!r}, expected at least 1")
 
 
 @dataclass

@@ -57,8 +57,9 @@ class InitConfig:
         for name in ("grid_step_m", "search_margin_m", "min_path_m", "block_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[init] {name} = {getattr(self, name)!r}, expected a positive number")
-        if self.max_search_rounds < 10 or self.block_rounds < 1:
-            raise ConfigError("[init] max_search_rounds must be >= 10 and block_rounds >= 1")
+        for name, low in (("max_search_rounds", 10), ("block_rounds", 1)):
+            if getattr(self, name) < low:
+                raise ConfigError(f"[init] {name} = {getattr(self, name)!r}, expected at least {low}")
 
 
 # ---------------------------------------------------------------------------- pure maths

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-from pathlib import Path
 
+from fgslam.cli import out_path
 from fgslam.compare import compare
 
 log = logging.getLogger(__name__)
@@ -17,7 +17,7 @@ def add_parser(sub) -> None:
                                    "report (figures embedded) and a Markdown summary into DIR. Each run's own "
                                    "results go to DIR/<dataset>/<backend>/.")
     p.add_argument("datasets", nargs="+", metavar="DATASET", help="dataset folders")
-    p.add_argument("--out", metavar="DIR", type=Path, default=None,
+    p.add_argument("--out", metavar="DIR", type=out_path, default=None,
                    help="report folder (default: results/compare/<date_time>/, with a 'latest' link)")
     p.add_argument("--backends", default="batch,isam2,pf",
                    help="comma-separated backends to run (default: batch,isam2,pf)")

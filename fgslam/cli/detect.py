@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 from pathlib import Path
 
-from fgslam.config import load_sections, read_toml
+from fgslam.cli import out_path
 from fgslam.errors import FgslamError
+from fgslam.runner import load_run_config
 from fgslam.tools.dataset import ARRIVALS, load_dataset, save_arrivals
 from frontend.pipeline import FrontendConfig, detect
 
@@ -21,24 +23,26 @@ def add_parser(sub) -> None:
                                    "Writes arrivals.csv (round, speaker, t_s, snr_db, quality, first_rel_db) "
                                    "atomically. An existing output file is kept unless --force is given.")
     p.add_argument("dataset", metavar="DATASET", help="dataset folder (holding dataset.toml and the audio)")
-    p.add_argument("--out", metavar="FILE", default=None,
+    p.add_argument("--out", metavar="FILE", type=out_path, default=None,
                    help=f"output CSV (default: DATASET/{ARRIVALS}, which the dataset then uses)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("--config", metavar="FILE", default=None,
-                   help="TOML file with a [frontend] section overriding the defaults")
+                   help="run configuration TOML (as for fgslam run; its [frontend] section applies)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.dataset) / ARRIVALS
+    if out.is_dir():
+        raise FgslamError(f"{out}: is a folder, expected a CSV file name")
     if out.exists() and not args.force:
         raise FgslamError(f"{out}: exists, expected a new file (use --force to overwrite)")
-    cfg = FrontendConfig()
-    if args.config:
-        doc = read_toml(args.config)
-        cfg = load_sections({"frontend": doc["frontend"]} if "frontend" in doc else {},
-                            {"frontend": FrontendConfig}, args.config)["frontend"]
+    out.parent.mkdir(parents=True, exist_ok=True)  # (before the detection: a path that cannot be written fails now)
+    if not os.access(out.parent, os.W_OK):
+        raise FgslamError(f"{out.parent}: not writable, expected a folder for the output file")
+    # a run configuration (every section checked as fgslam run checks it); detect uses its [frontend]
+    cfg = load_run_config(args.config)["frontend"] if args.config else FrontendConfig()
     ds = load_dataset(args.dataset)
     arrivals = detect(ds, cfg, progress=not args.no_progress)
     save_arrivals(arrivals, ds.speaker_ids, out)

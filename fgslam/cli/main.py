@@ -54,6 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     except FgslamError as exc:
         print(f"fgslam {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except OSError as exc:  # a path the system refused (an output folder that is a file, no permission, ...)
+        where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+        print(f"fgslam {args.command}: error: {where + ': ' if where else ''}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
     except KeyboardInterrupt:
         print(f"fgslam {args.command}: interrupted", file=sys.stderr)
         return 130

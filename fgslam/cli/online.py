@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 
+from fgslam.cli import out_path
 from fgslam.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,7 @@ def add_parser(sub) -> None:
                     "the results of 'fgslam run' are written to DIR (plus arrivals.csv).")
     p.add_argument("dataset", metavar="DATASET",
                    help="dataset folder; with --input only its dataset.toml is used (chirps, schedule, speakers)")
-    p.add_argument("--out", metavar="DIR", required=True, help="results folder")
+    p.add_argument("--out", metavar="DIR", type=out_path, required=True, help="results folder")
     p.add_argument("--speed", type=_speed, default=1.0, metavar="FACTOR",
                    help="pacing of a recording: 1 = real time (default), 'max' = as fast as possible")
     p.add_argument("--input", type=_device, default=None, metavar="DEVICE",

@@ -6,9 +6,10 @@ import argparse
 import tomllib
 from pathlib import Path
 
+from fgslam.cli import out_path
 from fgslam.config import read_toml
 from fgslam.errors import ConfigError
-from fgslam.runner import BACKENDS, run_dataset
+from fgslam.runner import BACKENDS, load_run_config, run_dataset
 from fgslam.tools.dataset import load_dataset
 from fgslam.tools.layout import new_run_dir, point_latest
 
@@ -24,7 +25,7 @@ def add_parser(sub) -> None:
                               "to DIR/config.toml. Flags override the file, e.g. --set graph.range_sigma_m=0.002.")
     p.add_argument("dataset", metavar="DATASET", help="dataset folder (holding dataset.toml)")
     p.add_argument("--backend", choices=list(BACKENDS), default="batch", help="estimator (default: batch)")
-    p.add_argument("--out", metavar="DIR", type=Path, default=None,
+    p.add_argument("--out", metavar="DIR", type=out_path, default=None,
                    help="results folder (default: results/<dataset>/<date_time>/, with a 'latest' link)")
     p.add_argument("--config", metavar="FILE", help="run configuration TOML")
     p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[], dest="overrides",
@@ -63,10 +64,13 @@ def run(args: argparse.Namespace) -> int:
     if not progress:
         overrides.append("isam2.progress=false")
     doc = apply_overrides(doc, overrides)
+    # checked before any work, and named by its file (and --set where that changed it)
+    where = " with ".join(w for w in (args.config, "--set" if args.overrides else "") if w) or "--set"
+    sections = load_run_config(doc, where)
     ds = load_dataset(args.dataset)
     out = args.out or new_run_dir(ds.name)
     try:
-        metrics = run_dataset(ds, args.backend, out, config=doc, progress=progress)
+        metrics = run_dataset(ds, args.backend, out, config=sections, progress=progress)
     except BaseException:
         if args.out is None and not any(out.iterdir()):
             out.rmdir()  # a failed run leaves no empty run folder behind

@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import typing
 
+from fgslam.cli import out_path
 from fgslam.config import read_toml, section_from_dict
 from fgslam.sim import Scenario, simulate
 from fgslam.sim.scenario import scenario_fields
@@ -26,7 +27,7 @@ def add_parser(sub) -> None:
                                    "OUT: audio.flac, dataset.toml, odometry.csv and groundtruth/. "
                                    "Deterministic for a given --seed.",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("out", metavar="OUT", help="new dataset folder to write (must not exist, or be empty)")
+    p.add_argument("out", metavar="OUT", type=out_path, help="new dataset folder to write (must not exist, or be empty)")
     p.add_argument("--scenario", metavar="FILE", help="TOML file with scenario keys (same names as the options, "
                                                       "with underscores); options given here override it")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -4,13 +4,24 @@ from __future__ import annotations
 
 import argparse
 import logging
-from pathlib import Path
 
+from fgslam.cli import out_path
 from fgslam.sweep import aggregate, load_sweep, run_sweep
 from fgslam.tools.layout import new_run_dir, point_latest
 from fgslam.tools.report import write_sweep
 
 log = logging.getLogger(__name__)
+
+
+def _workers(text: str) -> int:
+    """``--workers``: a positive integer (0 workers would wait for ever)."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive number of workers")
+    return n
 
 
 def add_parser(sub) -> None:
@@ -20,12 +31,12 @@ def add_parser(sub) -> None:
                                    "sweep.csv, summary.md and one plot per parameter. Failed runs are listed, "
                                    "not fatal. See fgslam.sweep for the file format.")
     p.add_argument("sweep", metavar="SWEEP.toml", help="sweep description ([sweep], [base], [grid], [config])")
-    p.add_argument("--out", metavar="DIR", type=Path, default=None,
+    p.add_argument("--out", metavar="DIR", type=out_path, default=None,
                    help="output folder (default: results/sweep/<date_time>/, with a 'latest' link)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="address of an existing Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: start a "
                         "local cluster)")
-    p.add_argument("--workers", type=int, default=2, help="workers of the local cluster (default: 2)")
+    p.add_argument("--workers", type=_workers, default=2, help="workers of the local cluster (default: 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 

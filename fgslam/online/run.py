@@ -35,7 +35,7 @@ from fgslam.errors import DatasetError, FgslamError
 from fgslam.estimate import Estimate
 from fgslam.online.session import OnlineSession, PoseUpdate
 from fgslam.online.source import AudioSource, Block, OdometryStream, RecordingSource
-from fgslam.runner import load_run_config
+from fgslam.runner import RECORD_SECTION, load_run_config
 from fgslam.tools.atomic import output_dir
 from fgslam.tools.dataset import ARRIVALS, Dataset, save_arrivals
 from fgslam.tools.results import scoring_mask, write_results
@@ -247,7 +247,7 @@ def run_online(ds: Dataset, out_dir: str | Path, config: dict | str | Path | Non
     """
     sections = load_run_config(config)
     out_dir = Path(out_dir)
-    with output_dir(out_dir):  # a failed run leaves no folder of its own behind
+    with output_dir(out_dir, ds.root):  # a failed run leaves no folder of its own behind
         if source is None:
             if ds.audio is None:
                 raise DatasetError(f"{ds.name}: no [audio] recording to play; give a live source (--input)")
@@ -277,8 +277,9 @@ def run_online(ds: Dataset, out_dir: str | Path, config: dict | str | Path | Non
             est.info["error"] = error
         if session.found:
             save_arrivals(session.arrivals(), ds.speaker_ids, out_dir / ARRIVALS)
-        effective = {"run": {"backend": "online", "dataset": str(ds.root or ds.name),
-                             "speed": "max" if speed is None else float(speed), "odometry": odometry is not None},
+        effective = {RECORD_SECTION: {"backend": "online", "dataset": str(ds.root or ds.name),
+                                      "speed": "max" if speed is None else float(speed),
+                                      "odometry": odometry is not None},
                      **sections}
         mask = scoring_mask(ds, est.t_s) if len(est.t_s) else None
         return write_results(out_dir, ds, est, sections_to_toml(effective), runtime, metrics_mask=mask)

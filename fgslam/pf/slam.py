@@ -78,6 +78,15 @@ class PfConfig:
         for name in ("cell_m", "voxel_m", "range_sigma_m", "z_max", "init_sigma_m", "jitter"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[pf] {name} = {getattr(self, name)!r}, expected a positive number")
+        for name in ("margin_m", "margin_z_m", "heading_sigma_rad", "motion_floor_m", "heading_walk_rad",
+                     "random_walk_mps", "map_min_ratio", "clock_walk_m", "clock_drift_walk_mps",
+                     "clock_drift_sigma_mps", "clock_jitter_m", "odometry_sigma_per_m", "odometry_sigma_yaw_per_m"):
+            value = getattr(self, name)
+            if value is not None and not value >= 0:
+                raise ConfigError(f"[pf] {name} = {value!r}, expected a number >= 0")
+        for name, low in (("seed", 0), ("map_max_points", 1), ("clock_window_rounds", 1)):
+            if getattr(self, name) < low:
+                raise ConfigError(f"[pf] {name} = {getattr(self, name)!r}, expected an integer >= {low}")
         if self.particles < 10:
             raise ConfigError(f"[pf] particles = {self.particles}, expected at least 10")
         if not 0 < self.resample_ess <= 1:

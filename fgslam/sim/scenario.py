@@ -100,6 +100,10 @@ class Scenario:
         for i, p in enumerate(self.speaker_positions):
             if len(p) != 3 or not all(0 < x < r for x, r in zip(p, self.room_m)):
                 raise ConfigError(f"scenario: speaker_positions[{i}] = {p!r}, expected [x, y, z] inside the room")
+            if self.dimension == 2 and abs(p[2] - self.height_m) > 1e-9:
+                # a 2D dataset has no z: the acoustics would use this one, the truth the plane's
+                raise ConfigError(f"scenario: speaker_positions[{i}] = {p!r}: in 2D every speaker is at height_m = "
+                                  f"{self.height_m!r}, expected z = {self.height_m!r}")
         if self.speaker_positions and len(self.speaker_positions) != self.speakers:
             raise ConfigError(f"scenario: speaker_positions has {len(self.speaker_positions)} entries, "
                               f"expected speakers = {self.speakers}")

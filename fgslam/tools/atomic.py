@@ -59,14 +59,24 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def output_dir(path: str | os.PathLike) -> Iterator[Path]:
+def output_dir(path: str | os.PathLike, dataset_root: str | os.PathLike | None = None) -> Iterator[Path]:
     """The results folder ``path`` for the body's writes, created when missing.
 
     If the body fails and the folder was created here, it is removed again
     (with what the body wrote into it), so a failed run leaves nothing behind;
-    a folder that existed before is left as it is.
+    a folder that existed before is left as it is. Refused (``FgslamError``): an
+    empty path, a path that is a file, and the dataset's own folder ``dataset_root``
+    (a run's ``arrivals.csv`` there would become the dataset's).
     """
+    from fgslam.errors import FgslamError
+
+    if not str(path).strip():
+        raise FgslamError("--out '': expected a results folder")
     out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise FgslamError(f"{out}: exists and is not a folder, expected a results folder")
+    if dataset_root is not None and out.resolve() == Path(dataset_root).resolve():
+        raise FgslamError(f"{out}: is the dataset's own folder, expected a separate results folder")
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     try:

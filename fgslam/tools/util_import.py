@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import io
 import logging
+import shutil
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -142,7 +144,7 @@ def read_anchors(path: str | Path) -> np.ndarray:
             pos = np.asarray(npz["an_pos"], dtype=np.float64)
     except FileNotFoundError:
         raise DatasetError(f"{path}: not found, expected a .npz file with the anchor positions 'an_pos'") from None
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:  # (a truncated file: BadZipFile)
         raise DatasetError(f"{path.name}: unreadable .npz ({exc})") from None
     if pos.ndim != 2 or pos.shape[1] != 3 or len(pos) < 2 or not np.isfinite(pos).all():
         raise DatasetError(f"{path.name}: 'an_pos' has shape {pos.shape}, expected K x 3 finite positions (m)")
@@ -269,14 +271,15 @@ def import_util(flight_csv: str | Path, anchors_npz: str | Path, out: str | Path
         Bad or truncated input, or ``out`` exists and is not empty (without ``overwrite``).
     """
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise DatasetError(f"{out}: exists and is not an empty folder, expected a new output folder "
-                           "(or pass overwrite)")
+    replace = out.exists() and not (out.is_dir() and not any(out.iterdir()))
+    if replace and not (overwrite and out.is_dir() and (out / "dataset.toml").is_file()):
+        raise DatasetError(f"{out}: exists and is not an empty folder, expected a new output folder"
+                           + (" or a dataset folder to replace" if overwrite else
+                              " (--overwrite replaces a dataset folder)"))
+    here = Path.cwd().resolve()
+    if out.resolve() == here or out.resolve() in here.parents:
+        raise DatasetError(f"{out}: is the current folder or holds it, expected another output folder")
     ds, imu, tof = util_dataset(flight_csv, anchors_npz, unknown_anchors, lever_arm_m, name)
-    if out.exists() and overwrite:
-        import shutil
-
-        shutil.rmtree(out) if out.is_dir() else out.unlink()
     with atomic_dir(out) as tmp:
         save_dataset(ds, tmp)
         if imu is not None:
@@ -288,6 +291,8 @@ def import_util(flight_csv: str | Path, anchors_npz: str | Path, out: str | Path
             write_table(tmp / TOF_FILE, {"t_s": tof[:, 0], "range_m": tof[:, 1]},
                         comment="downward laser range (ToF) of the UTIL flight, m, along the body's -z axis "
                                 "(not part of the fgslam dataset format)")
+        if replace:  # the new dataset is complete: the old one goes just before the rename
+            shutil.rmtree(out)
     log.info("%s: %d TDOA rows, %d truth poses, %d anchors (%d unknown) -> %s", Path(flight_csv).name,
              len(ds.tdoa), len(ds.truth.trajectory), len(ds.speakers), len(set(unknown_anchors)), out)
     ds.root = out
