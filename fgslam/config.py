@@ -32,7 +32,7 @@ def section_from_dict(cls: type, doc: dict, where: str) -> Any:
     for key, value in doc.items():
         if key not in fields:
             raise ConfigError(f"{where}: unknown key '{key}', expected one of {', '.join(fields)}")
-        values[key] = _coerce(value, hints[key], f"{where}.{key}")
+        values[key] = _coerce(value, hints[key], f"{where} {key}")
     try:
         obj = cls(**values)
     except (TypeError, ValueError) as exc:
@@ -97,8 +97,14 @@ def load_sections(doc: dict, sections: dict[str, type], where: str) -> dict[str,
     if unknown:
         raise ConfigError(f"{where}: unknown section [{unknown[0]}], expected one of "
                           + ", ".join(f"[{s}]" for s in sections))
-    return {name: section_from_dict(cls, doc.get(name, {}), f"{where}: [{name}]")
-            for name, cls in sections.items()}
+    out = {}
+    for name, cls in sections.items():
+        try:
+            out[name] = section_from_dict(cls, doc.get(name, {}), f"{where}: [{name}]")
+        except ConfigError as exc:  # a section's own range checks do not know the file: named here
+            text = str(exc)
+            raise ConfigError(text if text.startswith(f"{where}:") else f"{where}: {text}") from None
+    return out
 
 
 def to_plain(obj: Any) -> Any:

@@ -63,7 +63,10 @@ def detect(ds: Dataset, cfg: FrontendConfig | None = None, progress: bool = True
     with tqdm(total=audio.frames, unit="sample", unit_scale=True, disable=not progress,
               desc=f"detect {audio.file}", leave=False) as bar:
         for block in audio.blocks(cfg.block_size):
-            found += det.push(block)
+            try:
+                found += det.push(block)
+            except AudioError as exc:  # (the detector does not know the file)
+                raise AudioError(f"{audio.file}: {exc}") from None
             bar.update(len(block))
     found += det.flush()
     check_recording(det, audio.file, audio.channel, audio.channels)

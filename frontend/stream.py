@@ -181,6 +181,10 @@ class StreamingDetector:
             raise RuntimeError("push() after flush()")
         if len(block):
             clipped, peak = kernels.clip_count(block, self.cfg.clip_level)
+            if not math.isfinite(peak):  # (NaN or inf: a float WAV can hold them; the matched filter cannot)
+                i = self.samples_seen + int(np.flatnonzero(~np.isfinite(block))[0])
+                raise AudioError(f"sample {i} ({i / self.fs_hz:.3f} s) is {block[i - self.samples_seen]}, "
+                                 "expected finite audio samples")
             self.clipped += clipped
             self.peak_abs = max(self.peak_abs, peak)
         self.samples_seen += len(block)

@@ -62,7 +62,7 @@ def test_scenario_file_and_flags(tmp_path):
      "[online] lag_s = -1.0, expected 0 (full iSAM2) or a lag in seconds"),
     # TOML's nan: every float setting refuses it (lag_s = nan used to run a smoother with a NaN lag)
     (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--speed", "max", "--set", "online.lag_s=nan"],
-     "[online].lag_s = nan, expected a finite number"),
+     "[online] lag_s = nan, expected a finite number"),
     (["run", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "frontend.oversample=0.5"],
      "[frontend] oversample = 0.5, expected >= 1"),
     # a block of 0 samples used to hang the detector, -1 to crash it

@@ -246,7 +246,7 @@ MALFORMED_CSV = [
     ("ragged row", "tdoa.csv", "t_s,speaker_a,speaker_b,range_diff_m\n0,S0,S1\n", "tdoa.csv: line 2: expected 4 comma-separated"),
     ("same speaker pair", "tdoa.csv", "t_s,speaker_a,speaker_b,range_diff_m\n0,S0,S0,1\n", "speaker_a = speaker_b = 'S0'"),
     ("unknown truth speaker", "groundtruth/speakers.csv", "speaker,x_m,y_m\nS7,0,0\n", "unknown speaker id 'S7'"),
-    ("negative sigma", "tdoa.csv", "t_s,speaker_a,speaker_b,range_diff_m,sigma_m\n0,S0,S1,1,-1\n", "sigma_m must be positive"),
+    ("negative sigma", "tdoa.csv", "t_s,speaker_a,speaker_b,range_diff_m,sigma_m\n0,S0,S1,1,-1\n", "sigma_m = -1.0, expected a positive number"),
 ]
 
 

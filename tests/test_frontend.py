@@ -391,6 +391,12 @@ def test_bad_audio_clear_errors(tmp_path):
     with pytest.raises(AudioError, match="sample rate 44100"):
         make_dataset(root, x, chirps=[bad] + BANK[1:])
     assert cli_main(["detect", str(tmp_path / "silent"), "--no-progress"]) == 2
+    # a NaN sample (a float WAV can hold one): refused where it is, not turned into silence or noise
+    det = StreamingDetector(CHIRPS, FS_HZ, period_s=PERIOD_S)
+    block = x[:4096].copy()
+    block[1000] = np.nan
+    with pytest.raises(AudioError, match=r"sample 1000 \(0.021 s\) is nan, expected finite audio samples"):
+        det.push(block)
     # a chirp too short to have a band (20 us: one sample) passed the loader and crashed deep in the filter bank
     short = [Chirp(kind="lfm", f0_hz=c.f0_hz, f1_hz=c.f1_hz, duration_s=2e-5) for c in BANK[:1]] + BANK[1:]
     with pytest.raises(AudioError, match="speaker 'S0': chirp of 1 samples .* expected at least 16"):

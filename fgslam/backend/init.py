@@ -325,7 +325,8 @@ def _find_speakers(problem: Problem, st: State, n: int, icfg: InitConfig, offset
         st.speakers_m[j] = best[0]
         if offset_known and problem.latency_free[j]:
             st.latency_m[j] = best[1][0]  # the constant left over against the reference's offsets
-        log.info("init: speaker '%s' found at %s", problem.ds.speakers[j].id, np.round(best[0], 3))
+        log.info("init: speaker '%s' found at %s (in the frame of the initial track)", problem.ds.speakers[j].id,
+                 np.round(best[0], 3))
     if not offset_known:
         _offsets_from_speakers(problem, st, n, m_all, p_all)
 

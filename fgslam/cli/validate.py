@@ -27,5 +27,5 @@ def run(args: argparse.Namespace) -> int:
         if decoded < ds.audio.frames:
             raise AudioError(f"{ds.audio.file}: decodes to {decoded} of the {ds.audio.frames} samples its "
                              "header announces (truncated file?)")
-    log.info("%s: valid fgslam dataset (version 1, %dD, %d speakers)", args.dataset, ds.dimension, len(ds.speakers))
+    print(f"{args.dataset}: valid fgslam dataset (version 1, {ds.dimension}D, {len(ds.speakers)} speakers)")
     return 0

@@ -146,7 +146,8 @@ class Audio:
         try:
             data = sf.read(str(self.path), start=start, frames=frames, dtype="float64", always_2d=True)[0]
         except (sf.LibsndfileError, RuntimeError, OSError) as exc:
-            raise AudioError(f"{self.file}: unreadable audio ({_one_line(exc)})") from None
+            raise AudioError(f"{self.file}: unreadable audio ({_one_line(exc)}), expected a complete audio file "
+                             "(truncated or corrupt?)") from None
         return data[:, self.channel]
 
     def blocks(self, blocksize: int, start: int = 0) -> Iterator[np.ndarray]:
@@ -156,7 +157,8 @@ class Audio:
                                    dtype="float64", always_2d=True):
                 yield block[:, self.channel]
         except (sf.LibsndfileError, RuntimeError) as exc:
-            raise AudioError(f"{self.file}: unreadable audio ({_one_line(exc)})") from None
+            raise AudioError(f"{self.file}: unreadable audio ({_one_line(exc)}), expected a complete audio file "
+                             "(truncated or corrupt?)") from None
 
 
 @dataclass
@@ -520,7 +522,8 @@ def _load_tdoa(path: Path, ids: list[str]) -> Tdoa:
         raise t.fail(same[0], f"speaker_a = speaker_b = '{ids[a[same[0]]]}', expected two different speakers")
     sigma = t.columns.get("sigma_m")
     if sigma is not None and np.any(sigma <= 0):
-        raise t.fail(int(np.nonzero(sigma <= 0)[0][0]), "sigma_m must be positive")
+        bad = int(np.nonzero(sigma <= 0)[0][0])
+        raise t.fail(bad, f"sigma_m = {float(sigma[bad])!r}, expected a positive number")
     return Tdoa(t_s=t.columns["t_s"], speaker_a=a, speaker_b=b, range_diff_m=t.columns["range_diff_m"],
                 sigma_m=sigma, extra=t.extra)
 
