@@ -122,5 +122,17 @@ def to_plain(obj: Any) -> Any:
 
 
 def sections_to_toml(sections: dict[str, Any]) -> str:
-    """TOML text of the effective configuration."""
-    return tomli_w.dumps(to_plain(sections))
+    """TOML text of the effective configuration.
+
+    TOML has no null: a setting left at None (its default taken from the dataset or
+    elsewhere at run time) is listed as a comment at the end of its section, so that
+    the file names every setting.
+    """
+    parts = []
+    for name, obj in sections.items():
+        text = tomli_w.dumps({name: to_plain(obj)})
+        if dataclasses.is_dataclass(obj):
+            text += "".join(f"# {f.name} = None (unset: TOML has no null; see the section's docs for what applies)\n"
+                            for f in dataclasses.fields(obj) if getattr(obj, f.name) is None)
+        parts.append(text)
+    return "\n".join(parts)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import shutil
 import tempfile
@@ -78,6 +79,9 @@ def output_dir(path: str | os.PathLike, dataset_root: str | os.PathLike | None =
     if dataset_root is not None and out.resolve() == Path(dataset_root).resolve():
         raise FgslamError(f"{out}: is the dataset's own folder, expected a separate results folder")
     created = not out.exists()
+    if not created and any(out.iterdir()):
+        logging.getLogger(__name__).warning("%s: not empty; files there that this run does not write stay as "
+                                            "they are", out)
     out.mkdir(parents=True, exist_ok=True)
     try:
         yield out
