@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import signal
 import sys
 
 from fgslam import __version__
@@ -54,6 +55,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(message)s" if args.verbose == 0 else "%(levelname)s %(name)s: %(message)s")
+    # a process manager's SIGTERM ends a run as Ctrl-C does: no half-written results folder, and the online
+    # mode writes what it has
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        signal.signal(signal.SIGTERM, _interrupt)
+        handled = True
+    except ValueError:  # not the main thread (main() called from a worker): signals left alone
+        handled = False
     try:
         return int(args.func(args) or 0)
     except FgslamError as exc:
@@ -66,6 +75,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"fgslam {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if handled:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
