@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from fgslam.errors import ConfigError
@@ -115,11 +116,11 @@ class FrontendConfig:
             if getattr(self, name) < low:
                 raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected at least {low}")
         for name, lo, hi, low_open in (("alpha", 0.0, 1.0, True), ("beta", 0.0, 1.0, False),
-                                       ("clip_level", 0.0, 1.0, True), ("max_clipped_fraction", 0.0, 1.0, False)):
+                                       ("clip_level", 0.0, math.inf, True), ("max_clipped_fraction", 0.0, 1.0, False)):
             value = getattr(self, name)
             if not ((lo < value) if low_open else (lo <= value)) or not value <= hi:
                 raise ConfigError(f"[frontend] {name} = {value!r}, expected a number in "
-                                  f"{'(' if low_open else '['}{lo:g}, {hi:g}]")
+                                  f"{'(' if low_open else '['}{lo:g}, {hi:g}{']' if math.isfinite(hi) else ')'}")
         if not self.oversample >= 1.0:
             raise ConfigError(f"[frontend] oversample = {self.oversample!r}, expected >= 1 (the decimated "
                               "baseband rate over the widest chirp band)")

@@ -138,3 +138,27 @@ def test_run_config_is_reusable(tmp_path, capsys):
                                                                            "--out", str(tmp_path / "a.csv")]):
         assert main(["-q", *cmd, "--config", str(bogus)]) == 2
         assert f"{bogus}: unknown section [bogus]" in capsys.readouterr().err
+
+
+def test_sigterm_ends_like_ctrl_c(tmp_path):
+    """SIGTERM (a process manager stopping a live run) ends the command as Ctrl-C does: exit 130, one line,
+    and no half-written results folder (the online mode writes what it has, complete)."""
+    import json
+    import signal
+    import time
+
+    out = tmp_path / "live"
+    proc = subprocess.Popen([sys.executable, "-m", "fgslam.cli.main", "-q", "online", str(DATA / "room2d"),
+                             "--out", str(out), "--speed", "1"], stderr=subprocess.PIPE, text=True)
+    time.sleep(6.0)  # start-up and a few seconds of the 30 s recording paced at real time
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err
+    if out.exists():
+        assert json.loads((out / "metrics.json").read_text())["info"]["online"]["interrupted"]
+
+
+def test_detect_creates_nothing_before_its_checks(tmp_path, capsys):
+    out = tmp_path / "sub" / "a.csv"
+    assert main(["-q", "detect", str(tmp_path / "no_dataset"), "--out", str(out)]) == 2
+    assert not (tmp_path / "sub").exists() and not (tmp_path / "no_dataset").exists()

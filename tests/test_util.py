@@ -186,6 +186,10 @@ def test_overwrite_replaces_only_a_dataset(util_files, tmp_path, monkeypatch, ca
     (ds_dir / "extra.txt").write_text("old")
     assert main([*args, str(ds_dir)]) == 0  # a dataset folder is replaced as a whole
     assert (ds_dir / "dataset.toml").is_file() and not (ds_dir / "extra.txt").exists()
+    inside = ds_dir / "flight.csv"  # the inputs inside the folder to replace would go with it
+    inside.write_bytes(csv.read_bytes())
+    assert main(["import", "util", str(inside), "--anchors", str(npz), "--overwrite", "--out", str(ds_dir)]) == 2
+    assert inside.is_file() and "lies inside the output folder" in capsys.readouterr().err
     monkeypatch.chdir(ds_dir)
     assert main([*args, "."]) == 2
     assert "is the current folder" in capsys.readouterr().err

@@ -524,7 +524,9 @@ class Isam2Tracker:
         self.final_huber_passes += 1
         huber = self._solve_all(cur, n, "iSAM2 finish (Huber)", graph=self.problem.batch_graph(self.frame, n, huber=True))
         back = self._solve_all(huber, n, "iSAM2 re-solve")
-        # (kept only when it is not a worse optimum than the estimate before it, as in the batch)
+        # kept unless it ends worse than the estimate before it, as in the batch; that estimate is iSAM2's
+        # converged one, not an LM optimum (one more whole solve), so this rejects a little less readily than
+        # the batch does, which is enough for a detour that ran off (cost +27 % in docs/backend.md)
         if detour_ran_off(self.graph_all.error(cur), self.graph_all.error(back)):
             self.huber_detour_rejected += 1
             return

@@ -38,12 +38,13 @@ def run(args: argparse.Namespace) -> int:
         raise FgslamError(f"{out}: is a folder, expected a CSV file name")
     if out.exists() and not args.force:
         raise FgslamError(f"{out}: exists, expected a new file (use --force to overwrite)")
-    out.parent.mkdir(parents=True, exist_ok=True)  # (before the detection: a path that cannot be written fails now)
-    if not os.access(out.parent, os.W_OK):
-        raise FgslamError(f"{out.parent}: not writable, expected a folder for the output file")
     # a run configuration (every section checked as fgslam run checks it); detect uses its [frontend]
     cfg = load_run_config(args.config)["frontend"] if args.config else FrontendConfig()
     ds = load_dataset(args.dataset)
+    # before the detection, without creating anything: the nearest existing folder must take the file
+    parent = next(p for p in [out.parent, *out.parent.parents] if p.exists())
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise FgslamError(f"{parent}: not a writable folder, expected a place for {out}")
     arrivals = detect(ds, cfg, progress=not args.no_progress)
     save_arrivals(arrivals, ds.speaker_ids, out)
     log.info("%s: %d arrivals written", out, len(arrivals))

@@ -52,7 +52,7 @@ class Scenario:
     chirp_s: float = _opt(0.030, "chirp duration in s")
     taper: float = _opt(0.2, "Tukey window fraction of each chirp, 0..1")
     period_s: float = _opt(0.1, "emission period in s (all speakers emit together); at least RT60 / 2 keeps "
-                                "each round clear of the echoes of the rounds before it (docs/frontend.md)")
+                                "the echoes of earlier rounds 30 dB or more below each round's (docs/frontend.md)")
     first_s: float = _opt(0.1, "nominal time of the first emission on the recording clock in s")
     duration_s: float = _opt(30.0, "length of the recording in s")
     speed_mps: float = _opt(0.5, "microphone speed along its path in m/s")

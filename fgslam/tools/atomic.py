@@ -65,14 +65,13 @@ def output_dir(path: str | os.PathLike, dataset_root: str | os.PathLike | None =
 
     If the body fails and the folder was created here, it is removed again
     (with what the body wrote into it), so a failed run leaves nothing behind;
-    a folder that existed before is left as it is. Refused (``FgslamError``): an
-    empty path, a path that is a file, and the dataset's own folder ``dataset_root``
-    (a run's ``arrivals.csv`` there would become the dataset's).
+    a folder that existed before is left as it is. Refused (``FgslamError``): a
+    path that is a file, and the dataset's own folder ``dataset_root`` (a run's
+    ``arrivals.csv`` there would become the dataset's). (An empty path is the
+    current folder here; the command line refuses ``--out ''``.)
     """
     from fgslam.errors import FgslamError
 
-    if not str(path).strip():
-        raise FgslamError("--out '': expected a results folder")
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise FgslamError(f"{out}: exists and is not a folder, expected a results folder")

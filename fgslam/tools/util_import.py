@@ -276,9 +276,14 @@ def import_util(flight_csv: str | Path, anchors_npz: str | Path, out: str | Path
         raise DatasetError(f"{out}: exists and is not an empty folder, expected a new output folder"
                            + (" or a dataset folder to replace" if overwrite else
                               " (--overwrite replaces a dataset folder)"))
+    if replace and out.is_symlink():
+        raise DatasetError(f"{out}: is a symbolic link, expected a dataset folder to replace")
     here = Path.cwd().resolve()
     if out.resolve() == here or out.resolve() in here.parents:
         raise DatasetError(f"{out}: is the current folder or holds it, expected another output folder")
+    for src in (Path(flight_csv), Path(anchors_npz)):  # replacing the folder would delete the inputs too
+        if replace and out.resolve() in src.resolve().parents:
+            raise DatasetError(f"{src}: lies inside the output folder {out}, expected inputs outside it")
     ds, imu, tof = util_dataset(flight_csv, anchors_npz, unknown_anchors, lever_arm_m, name)
     with atomic_dir(out) as tmp:
         save_dataset(ds, tmp)
