@@ -105,6 +105,9 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
         from fgslam.backend.isam2 import check_lag
 
         check_lag(sections["isam2"], ds.emission.period_s)  # before the frontend, not after it
+    from fgslam.backend.graph import check_reference_speaker
+
+    check_reference_speaker(sections["graph"], ds.speaker_ids)  # also before the frontend
     out_dir = Path(out_dir)
     with output_dir(out_dir, ds.root):  # a failed run leaves no folder of its own behind
         runtime: dict[str, float] = {}

@@ -77,6 +77,9 @@ def test_scenario_file_and_flags(tmp_path):
     (["run", str(DATA / "room2d"), "--out", str(DATA / "room2d")], "is the dataset's own folder"),
     (["detect", str(DATA / "room2d"), "--out", str(DATA / "room2d")], "is a folder, expected a CSV file name"),
     (["sweep", "x.toml", "--workers", "0"], "expected a positive number of workers"),
+    # checked before the frontend runs (its log lines came first)
+    (["run", str(DATA / "room2d"), "--out", "/nonexistent/out", "--set", "graph.reference_speaker=S9"],
+     "[graph] reference_speaker = 'S9', expected one of S0, S1, S2, S3"),
     (["simulate", "/nonexistent/x", "--dimension", "2", "--speaker-positions", "1,1,1", "2,2,1.2", "3,3,1.2",
       "4,1,1.2"], "in 2D every speaker is at height_m = 1.2"),
 ])

@@ -71,6 +71,12 @@ def detour_ran_off(error_before: float, error_after: float) -> bool:
     return ran_off
 
 
+def check_reference_speaker(cfg: GraphConfig, ids: list[str]) -> None:
+    """``[graph] reference_speaker`` names one of the dataset's speakers (or is empty); else ConfigError."""
+    if cfg.reference_speaker and cfg.reference_speaker not in ids:
+        raise ConfigError(f"[graph] reference_speaker = '{cfg.reference_speaker}', expected one of " + ", ".join(ids))
+
+
 def insert_double(values: gtsam.Values, key: int, x: float) -> None:
     """``values.insert(key, x)`` for a float, by keyword: pybind11 then skips the 45 overloads before the
     float one by their argument names instead of trying to convert ``x`` to each type (9 us, not 23 us)."""
@@ -229,9 +235,7 @@ class Problem:
     def _reference(self) -> int:
         ids = self.ds.speaker_ids
         if self.cfg.reference_speaker:
-            if self.cfg.reference_speaker not in ids:
-                raise ConfigError(f"[graph] reference_speaker = '{self.cfg.reference_speaker}', expected one of "
-                                  + ", ".join(ids))
+            check_reference_speaker(self.cfg, ids)
             return ids.index(self.cfg.reference_speaker)
         known = np.nonzero(self.known)[0]
         if len(known):
