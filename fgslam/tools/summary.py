@@ -11,7 +11,9 @@ def _fmt_pos(p) -> str:
 
 def dataset_summary(ds: Dataset) -> str:
     """Multi-line description: duration, speakers, rounds and files present."""
-    lines = [f"dataset   {ds.name}  ({ds.dimension}D, c = {ds.speed_of_sound_mps:g} m/s)"]
+    # the speed of sound matters only to arrival times (not to range differences such as UWB TDOA)
+    sound = f", c = {ds.speed_of_sound_mps:g} m/s" if ds.audio is not None or ds.arrivals is not None else ""
+    lines = [f"dataset   {ds.name}  ({ds.dimension}D{sound})"]
     if ds.audio is not None:
         a = ds.audio
         lines.append(f"audio     {a.file}: {a.duration_s:.2f} s at {a.fs_hz} Hz, channel {a.channel} of {a.channels}")
