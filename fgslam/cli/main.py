@@ -81,7 +81,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+    """SIGTERM handled by whatever handles SIGINT now (the online mode: stop between two blocks)."""
+    handler = signal.getsignal(signal.SIGINT)
+    if callable(handler):
+        handler(signal.SIGINT, frame)
+    else:
+        raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
