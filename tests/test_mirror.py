@@ -206,3 +206,25 @@ def test_mirror_candidate_keeps_the_latency_links(dataset):
     assert start.atDouble(D(MIRRORED)) == pytest.approx(lat_m)
     # 5 cm more latency on one speaker costs about its residuals' worth, not the exact links' (1e8 before)
     assert graph.error(start) < 100 * graph.error(values)
+
+
+def test_a_path_far_from_any_plane_skips_the_check_before_reading_the_estimate(monkeypatch):
+    """2D loop path: the tracking checks (at doubling times) and the finish's find the path far from a line on
+    the tracker's own state, and stop before reading the whole estimate (58 ms at 4000 rounds) and the candidate
+    search; a flat path still gets there (the tests above)."""
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the mirror check read the estimate of a path far from any plane")
+
+    monkeypatch.setattr(isam2_mod, "resolve_mirrors", forbidden)
+    ds, _ = make_dataset(SyntheticConfig(seed=3, duration_s=40.0))  # spread 0.63 of its largest at the check
+    gcfg, icfg, acfg = GraphConfig(), InitConfig(), Isam2Config(progress=False)
+    problem = solve.make_problem(ds, gcfg)
+    st, n = bootstrap_window(problem, icfg, acfg)
+    tracker = Isam2Tracker(problem, gcfg, icfg, acfg)
+    tracker.bootstrap(st, n)
+    checked = set()
+    for i in range(n, len(problem.rounds)):
+        tracker.add_round(i)
+        checked.add(tracker._mirror_n[0])
+    assert len(checked - {0}) >= 1  # a check was due while tracking
+    assert tracker._check_mirrors(len(problem.rounds), final=True) == []

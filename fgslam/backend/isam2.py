@@ -40,7 +40,7 @@ from fgslam.backend.graph import (LATE_PASSES, GraphConfig, Problem, State, deto
                                   position_sigma_m)
 from fgslam.backend.init import InitConfig, initialize_window, predict_round, propagate
 from fgslam.backend.measurements import Columns
-from fgslam.backend.mirror import EXPLORE_CONVERGED_M, resolve_mirrors, warn_ambiguous
+from fgslam.backend.mirror import EXPLORE_CONVERGED_M, clearly_not_flat, resolve_mirrors, warn_ambiguous
 from fgslam.backend.optimize import largest_change, levenberg_marquardt
 from fgslam.errors import ConfigError, SolverError
 
@@ -397,6 +397,11 @@ class Isam2Tracker:
         if self._mirror_n == (n, True) or self._mirror_n == (n, final):
             return self._mirror_ambiguous  # these rounds were checked already (at least as thoroughly)
         self._mirror_n = (n, final)
+        # a path far from any plane has no mirror images: decided on the tracker's own state, before reading the
+        # whole estimate from the solver (that read cost 58 ms at 4000 rounds, growing with the recording)
+        if clearly_not_flat(problem, self.st, n):
+            self._mirror_ambiguous = []
+            return []
         cur = self.current(self.st, n)
         st = self._merge(self.st, cur, n)  # smoothed as far as the solver holds the rounds
         for j in np.nonzero(problem.active & ~problem.known)[0]:  # the current speaker segment's

@@ -77,11 +77,23 @@ def _reflect(s_m: np.ndarray, centre: np.ndarray, normal: np.ndarray) -> np.ndar
     return s_m - 2.0 * ((s_m - centre) @ normal) * normal
 
 
+def flatness(path_m: np.ndarray) -> float:
+    """The points ``path_m`` (n, d): their smallest spread over their largest (0: on a plane)."""
+    spread = np.linalg.svd(path_m - path_m.mean(0), compute_uv=False)
+    return float(spread[-1] / spread[0])
+
+
 def flat(path_m: np.ndarray) -> bool:
     """Whether the points ``path_m`` (n, d) lie near a plane: smallest spread below ``FLAT_RATIO`` of the largest."""
-    spread = np.linalg.svd(path_m - path_m.mean(0), compute_uv=False)
-    log.debug("mirror check: the path's spread across its plane is %.3f of its largest", spread[-1] / spread[0])
-    return bool(spread[-1] <= FLAT_RATIO * spread[0])
+    ratio = flatness(path_m)
+    log.debug("mirror check: the path's spread across its plane is %.3f of its largest", ratio)
+    return ratio <= FLAT_RATIO
+
+
+def clearly_not_flat(problem: Problem, st: State, n: int) -> bool:
+    """Is the path of rounds [0, n) in ``st`` far from flat (``FLAT_RATIO`` x 1.5)? Then there is no mirror image
+    to check, whatever the last millimetres of smoothing (a cheap test before reading the whole estimate)."""
+    return flatness(_path(problem, st, n)) > 1.5 * FLAT_RATIO
 
 
 def mirror_candidates(problem: Problem, st: State, n: int, centre: np.ndarray, normal: np.ndarray

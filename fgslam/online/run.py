@@ -17,6 +17,7 @@ the round's last direct-path chirp (the frontend's look-ahead, audio seconds).
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import sys
@@ -61,6 +62,9 @@ class RoundEvent:
     wall_s: float
     session: OnlineSession
 
+
+#: stream time between two gc.freeze() calls while streaming, s
+GC_FREEZE_EVERY_S = 10.0
 
 @dataclass
 class OnlineStats:
@@ -147,7 +151,7 @@ def stream_rounds(ds: Dataset, source: Iterable[Block], fs_hz: float, session: O
     block_size = sections["online"].block_size
     expected = 0
     t_wall0 = time.perf_counter()
-    next_rss = 0.0
+    next_rss = next_freeze = 0.0
 
     def feed(found: list[Arrival], t_in: float, now_s: float) -> None:
         # one session update per completed round (the frontend reports rounds in order)
@@ -202,11 +206,18 @@ def stream_rounds(ds: Dataset, source: Iterable[Block], fs_hz: float, session: O
                 if now_s >= next_rss:
                     stats.rss_mb.append((now_s, rss_mb() or 0.0, session.n_rounds))
                     next_rss = now_s + rss_every_s
+                if now_s >= next_freeze:
+                    # the objects so far out of the cyclic garbage collector's reach: its full collections walked
+                    # every live object of the session and stalled a round by 50-70 ms (docs/online.md)
+                    gc.freeze()
+                    next_freeze = now_s + GC_FREEZE_EVERY_S
                 if stop.set:
                     raise KeyboardInterrupt
         except KeyboardInterrupt:
             stats.interrupted = True
             log.warning("interrupted at %.2f s of stream; writing the results so far", expected / fs_hz)
+        finally:
+            gc.unfreeze()  # collectable again once the stream is over
         # 4. the tail: rounds the last samples complete
         t_in = time.perf_counter()
         feed(det.flush(), t_in, expected / fs_hz)
