@@ -151,14 +151,19 @@ def test_sigterm_ends_like_ctrl_c(tmp_path):
     import time
 
     out = tmp_path / "live"
-    proc = subprocess.Popen([sys.executable, "-m", "fgslam.cli.main", "-q", "online", str(DATA / "room2d"),
+    proc = subprocess.Popen([sys.executable, "-m", "fgslam.cli.main", "online", str(DATA / "room2d"),
                              "--out", str(out), "--speed", "1"], stderr=subprocess.PIPE, text=True)
-    time.sleep(6.0)  # start-up and a few seconds of the 30 s recording paced at real time
+    seen = []
+    for line in proc.stderr:  # start-up (imports, kernels compiled or loaded) can take long on a loaded machine
+        seen.append(line)
+        if "stream open" in line:
+            break
+    time.sleep(3.0)  # a few seconds of the 30 s recording, paced at real time
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err
-    if out.exists():
-        assert json.loads((out / "metrics.json").read_text())["info"]["online"]["interrupted"]
+    err = "".join(seen) + err
+    assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err, err[-2000:]
+    assert json.loads((out / "metrics.json").read_text())["info"]["online"]["interrupted"]
 
 
 def test_detect_creates_nothing_before_its_checks(tmp_path, capsys):

@@ -149,6 +149,7 @@ def stream_rounds(ds: Dataset, source: Iterable[Block], fs_hz: float, session: O
     warm_up_backend()  # and the backend's per-round fit (the bootstrap and every prediction)
     chirp_s = det.mf.n_chirp / fs_hz
     block_size = sections["online"].block_size
+    log.info("stream open (%d-sample blocks): rounds are reported as they complete; Ctrl-C stops", block_size)
     expected = 0
     t_wall0 = time.perf_counter()
     next_rss = next_freeze = 0.0
