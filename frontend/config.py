@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from fgslam.errors import ConfigError
@@ -104,7 +103,7 @@ class FrontendConfig:
     def __post_init__(self) -> None:
         # times and speeds that must be positive, counts that must be at least 1 (or 0 where 0 means off)
         for name in ("floor_window_s", "track_halfwidth_s", "late_gate_s", "first_path_window_s", "search_half_width_s",
-                     "max_spread_s", "max_speed_mps"):
+                     "max_spread_s", "max_speed_mps", "clip_level"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected a positive number")
         for name in ("late_gate_growth_s", "search_growth_s", "crosstalk_weight"):
@@ -115,12 +114,11 @@ class FrontendConfig:
                           ("nfft", 256), ("block_size", 64)):
             if getattr(self, name) < low:
                 raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected at least {low}")
-        for name, lo, hi, low_open in (("alpha", 0.0, 1.0, True), ("beta", 0.0, 1.0, False),
-                                       ("clip_level", 0.0, math.inf, True), ("max_clipped_fraction", 0.0, 1.0, False)):
-            value = getattr(self, name)
-            if not ((lo < value) if low_open else (lo <= value)) or not value <= hi:
-                raise ConfigError(f"[frontend] {name} = {value!r}, expected a number in "
-                                  f"{'(' if low_open else '['}{lo:g}, {hi:g}{']' if math.isfinite(hi) else ')'}")
+        if not 0 < self.alpha <= 1:
+            raise ConfigError(f"[frontend] alpha = {self.alpha!r}, expected a number in (0, 1]")
+        for name in ("beta", "max_clipped_fraction"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected a number in [0, 1]")
         if not self.oversample >= 1.0:
             raise ConfigError(f"[frontend] oversample = {self.oversample!r}, expected >= 1 (the decimated "
                               "baseband rate over the widest chirp band)")

@@ -51,7 +51,7 @@ import numpy as np  # noqa: E402
 from fgslam.backend.graph import GraphConfig  # noqa: E402
 from fgslam.backend.solve import Isam2Config, solve_batch, solve_isam2  # noqa: E402
 from fgslam.backend.synthetic import SyntheticConfig, make_dataset  # noqa: E402
-from fgslam.sim import bank_digest  # noqa: E402
+from fgslam.sim import Scenario, bank_digest  # noqa: E402
 from fgslam.tools.dataset import ARRIVALS, load_dataset, save_arrivals  # noqa: E402
 from fgslam.tools.results import compute_metrics  # noqa: E402
 
@@ -79,7 +79,7 @@ class Case:
     odometry: bool = True
     known_speakers: int = 1
     seed: int = 1
-    period_s: float = 0.1  # emission period (the simulator's default)
+    period_s: float = Scenario.period_s  # emission period (the simulator's default)
 
 
 CASES = [
@@ -97,10 +97,10 @@ QUICK = ["2d-rt0.5-snr5", "3d-hall-6spk-rt0.5"]
 
 def dataset(case: Case, duration_s: float):
     """The case's simulated dataset with frontend arrivals (both cached); frontend time or 0 when cached."""
-    from fgslam.sim import Scenario, simulate
+    from fgslam.sim import simulate
     from frontend.pipeline import detect
 
-    path = CACHE / f"be_{case.name}_d{duration_s:g}_s{case.seed}{'' if case.period_s == 0.1 else f'_p{case.period_s:g}'}"
+    path = CACHE / f"be_{case.name}_d{duration_s:g}_s{case.seed}{'' if case.period_s == Scenario.period_s else f'_p{case.period_s:g}'}"
     if not (path / "dataset.toml").is_file():
         room = [8.0, 6.0, 3.0] if case.dimension == 3 else [6.0, 4.5, 3.0]
         sc = Scenario(seed=case.seed, dimension=case.dimension, rt60_s=case.rt60_s, snr_db=case.snr_db,
@@ -239,7 +239,7 @@ def main() -> None:
                     help="comma-separated simulation seeds, each case run on each (default 1,2,3; --quick: 1)")
     ap.add_argument("--cases", type=lambda t: t.split(","), default=None,
                     help="comma-separated case names (default: all; see CASES)")
-    ap.add_argument("--period-s", type=float, default=0.1,
+    ap.add_argument("--period-s", type=float, default=Scenario.period_s,
                     help="emission period of the simulated recordings (default %(default)g s; docs/frontend.md, "
                          "'Echoes of earlier rounds')")
     ap.add_argument("--truth-arrivals", action="store_true",

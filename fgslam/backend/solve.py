@@ -151,6 +151,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         return True
 
     detour = problem.huber_detour(final)
+    rejected = False
     first = int(detour and not problem.has_odometry)
     if first:
         refit(0)  # the within-round motion from this solution before the detour, as the iSAM2 finish does
@@ -168,10 +169,11 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
         before, final_before, error_before = result, final, graph.error(result)
         result, _ = again(huber, result)
         result, final = again(graph, result)
-        if detour_ran_off(error_before, graph.error(result)):
+        rejected = detour_ran_off(error_before, graph.error(result))
+        if rejected:
             result, final, info["error_final"] = before, final_before, error_before
     info["huber_detour"] = detour
-    info["huber_detour_rejected"] = bool(detour) and result is before
+    info["huber_detour_rejected"] = rejected
     for p in range(first, refit_passes(problem)):
         if not refit(p):
             break

@@ -66,6 +66,7 @@ class RoundEvent:
 #: stream time between two gc.freeze() calls while streaming, s
 GC_FREEZE_EVERY_S = 10.0
 
+
 @dataclass
 class OnlineStats:
     """Per-round measurements of one online run (rounds after the bootstrap)."""

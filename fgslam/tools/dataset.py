@@ -146,8 +146,7 @@ class Audio:
         try:
             data = sf.read(str(self.path), start=start, frames=frames, dtype="float64", always_2d=True)[0]
         except (sf.LibsndfileError, RuntimeError, OSError) as exc:
-            raise AudioError(f"{self.file}: unreadable audio ({_one_line(exc)}), expected a complete audio file "
-                             "(truncated or corrupt?)") from None
+            raise self._unreadable(exc) from None
         return data[:, self.channel]
 
     def blocks(self, blocksize: int, start: int = 0) -> Iterator[np.ndarray]:
@@ -157,8 +156,11 @@ class Audio:
                                    dtype="float64", always_2d=True):
                 yield block[:, self.channel]
         except (sf.LibsndfileError, RuntimeError) as exc:
-            raise AudioError(f"{self.file}: unreadable audio ({_one_line(exc)}), expected a complete audio file "
-                             "(truncated or corrupt?)") from None
+            raise self._unreadable(exc) from None
+
+    def _unreadable(self, exc: Exception) -> AudioError:
+        return AudioError(f"{self.file}: unreadable audio ({_one_line(exc)}), expected a complete audio file "
+                          "(truncated or corrupt?)")
 
 
 @dataclass
