@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import NamedTuple
 
 from fgslam.errors import FgslamError
 from fgslam.runner import BACKENDS, load_run_config, run_dataset
@@ -14,12 +15,21 @@ from fgslam.tools.report import load_run, write_report
 log = logging.getLogger(__name__)
 
 
+class Comparison(NamedTuple):
+    """What :func:`compare` wrote, and which runs failed."""
+
+    html_path: Path
+    md_path: Path
+    runs: int  #: runs attempted
+    failed: list[str]  #: the failed runs, "<backend> on <dataset>" (their reasons are in the report)
+
+
 def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path | None = None,
-            config: str | Path | None = None, progress: bool = True) -> tuple[Path, Path]:
+            config: str | Path | None = None, progress: bool = True) -> Comparison:
     """Run every backend on every dataset into ``out_dir/<dataset>/<backend>/`` and write the report.
 
     A backend that fails on a dataset is shown as failed in the report, with its
-    one-line reason; the other runs go on. Returns the HTML and Markdown paths.
+    one-line reason; the other runs go on.
     """
     unknown = [b for b in backends if b not in BACKENDS]
     if unknown or not backends:
@@ -29,6 +39,7 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
     latest = out_dir is None
     out_dir = Path(new_run_dir("compare") if out_dir is None else out_dir)
     records = []
+    failed: list[str] = []
     folders: set[str] = set()
     for ds_dir, ds in zip(datasets, loaded):
         folder, n = ds.name, 1
@@ -44,8 +55,9 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
                 records.append(load_run(ds, backend, run_dir))
             except FgslamError as exc:
                 log.warning("%s on %s failed: %s", backend, ds.name, exc)
+                failed.append(f"{backend} on {ds.name}")
                 records.append(load_run(ds, backend, run_dir, error=str(exc)))
-    paths = write_report(records, out_dir)
+    html_path, md_path = write_report(records, out_dir)
     if latest:
         point_latest(out_dir)  # only once the report is complete
-    return paths
+    return Comparison(html_path, md_path, len(datasets) * len(backends), failed)

@@ -153,10 +153,15 @@ def datasets(draw) -> Dataset:
     ids = draw(st.lists(st.text("abcXYZ019_-", min_size=1, max_size=6), min_size=n_spk, max_size=n_spk,
                         unique=True))
     vec = st.lists(finite, min_size=dim, max_size=dim).map(np.array)
+
+    def sweep() -> Chirp:
+        f0_hz = draw(st.floats(1, 20000))
+        return Chirp(f0_hz=f0_hz, f1_hz=draw(st.floats(1, 20000).filter(lambda f: f != f0_hz)),
+                     duration_s=draw(st.floats(1e-4, 1)), taper=draw(st.floats(0, 1)))
+
     speakers = [Speaker(id=i, position=draw(st.none() | vec),
                         position_sigma_m=draw(st.floats(0, 10)), latency_s=draw(st.none() | finite),
-                        chirp=Chirp(f0_hz=draw(st.floats(1, 20000)), f1_hz=draw(st.floats(1, 20000)),
-                                    duration_s=draw(st.floats(1e-4, 1)), taper=draw(st.floats(0, 1))))
+                        chirp=sweep())
                 for i in ids]
 
     def times(n, strict):
@@ -220,6 +225,8 @@ MALFORMED_TOML = [
     ("unknown chirp kind", _toml('kind = "lfm"', 'kind = "sine"'), "key 'speakers[0].chirp.kind' = 'sine'"),
     ("channel out of range", _toml('channel = 1', 'channel = 5'), "key 'audio.channel' = 5, but audio.wav has 2"),
     ("chirp above Nyquist", _toml('f1_hz = 18500.0', 'f1_hz = 30000.0'), "above the Nyquist frequency"),
+    ("tone, not a sweep", _toml('f1_hz = 18500.0', 'f1_hz = 17000.0'),
+     "keys 'speakers[0].chirp.f0_hz' and 'speakers[0].chirp.f1_hz' are both 17000 Hz"),
     ("taper out of range", _toml('taper = 0.2', 'taper = 1.5'), "key 'speakers[0].chirp.taper' = 1.5"),
     ("nan in toml", _toml('sigma_m = 0.05', 'sigma_m = nan'), "key 'start.sigma_m' = nan, expected a finite"),
     ("no speakers", TOML[:TOML.index("[[speakers]]")], "no [[speakers]] tables"),

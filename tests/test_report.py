@@ -57,8 +57,9 @@ class _Page(HTMLParser):
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("compare")
-    html_path, md_path = compare([DATA / "room2d"], BACKENDS, out_dir=out, progress=False)
-    return out, html_path, md_path
+    done = compare([DATA / "room2d"], BACKENDS, out_dir=out, progress=False)
+    assert done.failed == []
+    return out, done.html_path, done.md_path
 
 
 def test_report_parses_has_figures_and_numbers_match_metrics(report):
@@ -135,3 +136,24 @@ def test_bad_sweep_file_refused(tmp_path):
     sweep.write_text("[sweep]\nbackends = ['magic']\n")
     with pytest.raises(ConfigError, match="backend 'magic' unknown"):
         load_sweep(sweep)
+
+
+def test_compare_failed_run_and_two_datasets_of_one_name(tmp_path, capsys):
+    """A run that fails is a row of the report, the others go on, and the exit code is 1; two datasets
+    of one name get a section (and a folder) each, each with its own speakers."""
+    from fgslam.backend.synthetic import SyntheticConfig, make_dataset
+    from fgslam.cli.main import main
+    from fgslam.tools.dataset import save_dataset
+
+    for n, name in ((1, "one"), (4, "four")):  # same seed: both are named synthetic-2d-seed2
+        save_dataset(make_dataset(SyntheticConfig(seed=2, duration_s=8.0, n_speakers=n))[0], tmp_path / name)
+    out = tmp_path / "report"
+    assert main(["-q", "compare", str(tmp_path / "one"), str(tmp_path / "four"), "--backends", "batch",
+                 "--out", str(out), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "1 of 2 runs failed: batch on synthetic-2d-seed2 " in err and "Traceback" not in err
+    md = (out / "summary.md").read_text()
+    assert "## synthetic-2d-seed2\n" in md and "## synthetic-2d-seed2_2\n" in md
+    assert "batch failed (dataset 'synthetic-2d-seed2': fewer than 2 speakers" in md
+    metrics = json.loads((out / "synthetic-2d-seed2_2" / "batch" / "metrics.json").read_text())
+    assert metrics["speaker_error"]["max_m"] < 0.05  # the 4-speaker dataset solved (10 us arrival noise)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 
 from fgslam.cli import out_path
 from fgslam.compare import compare
@@ -15,7 +16,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser("compare", help="run several backends on datasets and write one HTML + Markdown report",
                        description="Run the chosen backends on each DATASET and write a self-contained HTML "
                                    "report (figures embedded) and a Markdown summary into DIR. Each run's own "
-                                   "results go to DIR/<dataset>/<backend>/.")
+                                   "results go to DIR/<dataset>/<backend>/. A run that fails is a row of the "
+                                   "report and the others go on; the exit code is then 1.")
     p.add_argument("datasets", nargs="+", metavar="DATASET", help="dataset folders")
     p.add_argument("--out", metavar="DIR", type=out_path, default=None,
                    help="report folder (default: results/compare/<date_time>/, with a 'latest' link)")
@@ -27,8 +29,12 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    html_path, md_path = compare(args.datasets, [b.strip() for b in args.backends.split(",") if b.strip()],
-                                 out_dir=args.out, config=args.config, progress=not args.no_progress)
-    print(md_path.read_text())
-    print(f"report: {html_path}")
+    done = compare(args.datasets, [b.strip() for b in args.backends.split(",") if b.strip()],
+                   out_dir=args.out, config=args.config, progress=not args.no_progress)
+    print(done.md_path.read_text())
+    print(f"report: {done.html_path}")
+    if done.failed:
+        print(f"fgslam compare: {len(done.failed)} of {done.runs} runs failed: {', '.join(done.failed)} "
+              "(reasons in the report)", file=sys.stderr)
+        return 1
     return 0

@@ -407,7 +407,11 @@ def _load_chirp(c: "_Keys", where: str) -> Chirp:
     taper = c.non_negative("taper", default=0.2)
     if taper > 1:
         raise DatasetError(f"{TOML_NAME}: key '{where}.taper' = {taper}, expected a fraction in 0..1")
-    return Chirp(kind="lfm", f0_hz=c.positive("f0_hz"), f1_hz=c.positive("f1_hz"),
+    f0_hz, f1_hz = c.positive("f0_hz"), c.positive("f1_hz")
+    if f0_hz == f1_hz:  # a tone: no bandwidth, no arrival time
+        raise DatasetError(f"{TOML_NAME}: keys '{where}.f0_hz' and '{where}.f1_hz' are both {f0_hz:g} Hz, "
+                           "expected a sweep (two different frequencies)")
+    return Chirp(kind="lfm", f0_hz=f0_hz, f1_hz=f1_hz,
                  duration_s=c.positive("duration_s"), taper=taper,
                  amplitude=c.positive("amplitude", default=1.0),
                  extra=c.rest({"kind", "f0_hz", "f1_hz", "duration_s", "taper", "amplitude"}))

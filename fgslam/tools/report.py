@@ -237,7 +237,8 @@ def figure_frontend(records: list[RunRecord]) -> str | None:
         if len(res):
             a3.hist(np.clip(res, -10, 10), bins=80, histtype="step", color=f"C{i}", label=rec.backend)
     a3.set(xlabel="pseudo-range residual (cm, clipped at 10)", ylabel="arrivals", title="residuals", yscale="log")
-    a3.legend(fontsize=8)
+    if a3.get_legend_handles_labels()[0]:  # (no solution may place every speaker)
+        a3.legend(fontsize=8)
     return _png(fig)
 
 
@@ -266,9 +267,16 @@ def _table_rows(records: list[RunRecord]) -> list[list[str]]:
 def write_report(records: list[RunRecord], out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``report.html`` and ``summary.md`` for runs grouped by dataset."""
     out_dir = Path(out_dir)
-    by_ds: dict[str, list[RunRecord]] = {}
+    groups: dict[int, list[RunRecord]] = {}  # by dataset: two datasets may share a name
     for rec in records:
-        by_ds.setdefault(rec.dataset.name, []).append(rec)
+        groups.setdefault(id(rec.dataset), []).append(rec)
+    by_ds: dict[str, list[RunRecord]] = {}
+    for recs in groups.values():
+        name, n = recs[0].dataset.name, 1
+        while name in by_ds:  # (named as compare names their folders)
+            n += 1
+            name = f"{recs[0].dataset.name}_{n}"
+        by_ds[name] = recs
     header = ["backend"] + [title for _, title, _ in COLUMNS]
     md = ["# fgslam comparison", ""]
     body = []
