@@ -38,6 +38,12 @@ def test_simulate_then_validate_and_info(tmp_path, capsys):
     assert "speakers  4" in text and "groundtruth/arrivals.csv" in text
 
 
+def test_list_options_leave_the_positional_alone():
+    """``--band-hz LOW HIGH OUT``: a fixed-length option does not swallow the dataset folder after it."""
+    args = build_parser().parse_args(["simulate", "--band-hz", "13500", "23500", "out", "--room-m", "8", "6", "3"])
+    assert args.band_hz == [13500.0, 23500.0] and args.room_m == [8.0, 6.0, 3.0] and str(args.out) == "out"
+
+
 def test_scenario_file_and_flags(tmp_path):
     scen = tmp_path / "scenario.toml"
     scen.write_text("speakers = 3\nduration_s = 1.2\nrt60_s = 0.2\n")

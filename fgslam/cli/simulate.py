@@ -44,8 +44,8 @@ def add_parser(sub) -> None:
             inner = typing.get_args(hint)[0]
             if typing.get_origin(inner) is list:
                 kw.update(type=_point, nargs="+", metavar="X,Y,Z")
-            else:
-                kw.update(type=float, nargs="+", metavar="V")
+            else:  # a fixed count (room x, y, z; band low, high): a positional after it is not swallowed
+                kw.update(type=float, nargs=len(f.default_factory()), metavar="V")
         else:
             base = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
             kw["type"] = base[0]
