@@ -66,6 +66,36 @@ def lfm_at(chirp: Chirp, t_s: np.ndarray) -> np.ndarray:
     return chirp.amplitude * win * np.sin(phase)
 
 
+def emission_track(chirp: Chirp, fs_hz: int, period_s: float, n_periods: int, root: Path | None = None) -> np.ndarray:
+    """What one speaker plays: ``chirp`` at the start of each of ``n_periods`` periods.
+
+    Parameters
+    ----------
+    chirp : Chirp
+    fs_hz : int
+        Sample rate of the playback, Hz.
+    period_s : float
+        Emission period, s; ``period_s * fs_hz`` must be a whole number of samples
+        (else the emission times would jitter by up to half a sample, 3.6 mm at 48 kHz).
+    n_periods : int
+        The track's length in periods (a whole number, so that it loops without a seam).
+
+    Returns
+    -------
+    ndarray, (n_periods * period_s * fs_hz,) float64
+    """
+    n_period = period_s * fs_hz
+    if abs(n_period - round(n_period)) > 1e-6 or round(n_period) < 1:
+        raise ValueError(f"period_s = {period_s:g} s is {n_period:g} samples at {fs_hz} Hz, expected a whole number")
+    n_period = int(round(n_period))
+    one = waveform(chirp, fs_hz, root)
+    if len(one) > n_period:
+        raise ValueError(f"the chirp ({len(one)} samples) is longer than the period ({n_period} samples)")
+    track = np.zeros(n_periods * n_period)
+    track.reshape(n_periods, n_period)[:, :len(one)] = one
+    return track
+
+
 #: bank designs of :func:`design_bank`
 DESIGNS = ("subbands", "pairs")
 

@@ -12,7 +12,8 @@ from fgslam import __version__
 from fgslam.errors import FgslamError
 
 #: sub-command modules of :mod:`fgslam.cli`; each has ``add_parser(subparsers)`` and ``run(args) -> int``
-COMMANDS = ("simulate", "info", "validate", "detect", "run", "import_util", "compare", "sweep", "bench", "online")
+COMMANDS = ("simulate", "chirps", "info", "validate", "detect", "run", "import_util", "compare", "sweep", "bench",
+            "online")
 
 EXIT_USER_ERROR = 2
 log = logging.getLogger("fgslam")

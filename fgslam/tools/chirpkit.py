@@ -1,0 +1,135 @@
+"""A playback kit for a deployment: the chirp bank as audio files to play, and the recording's dataset.toml.
+
+``fgslam chirps`` writes it. Each speaker plays its own track (or one channel of
+the multichannel file), all started together; the microphone's recording, saved
+into the kit folder as ``audio.flac``, makes the folder a dataset.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import soundfile as sf
+import tomli_w
+
+from fgslam.errors import ConfigError, FgslamError
+from fgslam.tools.atomic import atomic_dir
+from fgslam.tools.dataset import Audio, Chirp, Dataset, Emission, Speaker, dataset_toml
+from frontend.chirps import DESIGNS, cross_talk_db, design_bank, emission_track
+
+log = logging.getLogger(__name__)
+
+#: per-speaker sweep width below which reverberant rooms cost timing accuracy several-fold (docs/frontend.md,
+#: "Known limits": 1.17 kHz per chirp gave 10.6 mm median error where 1.75 kHz gave 3.1-3.3 mm, RT60 0.3 s)
+NARROW_CHIRP_HZ = 1500.0
+PLAY_ALL = "play_all.wav"
+
+_HEADER = """\
+# Written by 'fgslam chirps' for a recording that does not exist yet. Play the speakers'
+# tracks together ({play_all}: one channel per speaker in the order below; or play_<id>.wav,
+# one per speaker), record the microphone into audio.flac in this folder (any format
+# soundfile reads; then change audio.file), add the positions you know ([[speakers]]
+# position = [...]) and, optionally, first_s under [emission]; then 'fgslam run {name}'.
+"""
+
+
+@dataclass
+class Kit:
+    """What :func:`write_kit` wrote."""
+
+    out: Path
+    ids: list[str]
+    chirps: list[Chirp]
+    worst_cross_talk_db: float  #: the largest leakage of one chirp into another's matched filter
+    n_periods: int
+
+
+def write_kit(out: str | Path, n_speakers: int, band_hz: tuple[float, float] = (16500.0, 23500.0),
+              chirp_s: float = 0.030, taper: float = 0.2, design: str = "subbands", fs_hz: int = 48000,
+              period_s: float = 0.1, loop_s: float = 60.0, level: float = 0.5, dimension: int = 2,
+              ids: list[str] | None = None, rt60_s: float | None = None) -> Kit:
+    """Design a chirp bank and write its playback files and the dataset.toml of the recording into ``out``.
+
+    Parameters
+    ----------
+    out : path
+        New (or empty) folder; written atomically.
+    n_speakers : int
+    band_hz, chirp_s, taper, design
+        As :func:`frontend.chirps.design_bank` (Hz, s).
+    fs_hz : int
+        Sample rate of the playback files, Hz; record at the same rate.
+    period_s : float
+        Emission period, s (a whole number of samples).
+    loop_s : float
+        Length of the playback files, s, rounded up to whole periods (they loop without a seam).
+    level : float
+        Peak level of each track, 0..1 of full scale.
+    dimension : int
+        2 or 3, for dataset.toml.
+    ids : list of str, optional
+        Speaker ids (default S1..Sn).
+    rt60_s : float, optional
+        The room's reverberation time, s, if known: a period shorter than RT60 / 2 is warned about.
+
+    Raises
+    ------
+    ConfigError
+        A value out of range.
+    FgslamError
+        ``out`` exists and is not an empty folder.
+    """
+    ids = ids or [f"S{j + 1}" for j in range(n_speakers)]
+    lo, hi = band_hz
+    checks = [(n_speakers >= 1, "speakers", n_speakers, "at least 1"),
+              (0 < lo < hi < fs_hz / 2, "band_hz", list(band_hz), f"0 < low < high < {fs_hz / 2:g} Hz (Nyquist)"),
+              (0 < chirp_s < period_s, "chirp_s", chirp_s, f"0 < chirp_s < period_s = {period_s:g}"),
+              (0 <= taper <= 1, "taper", taper, "0..1"), (design in DESIGNS, "design", design, " or ".join(DESIGNS)),
+              (0 < level <= 1, "level", level, "0 < level <= 1"), (dimension in (2, 3), "dimension", dimension, "2 or 3"),
+              (loop_s >= period_s, "loop_s", loop_s, f">= period_s = {period_s:g}"),
+              (len(ids) == n_speakers and len(set(ids)) == n_speakers and all(ids), "ids", ",".join(ids),
+               f"{n_speakers} different non-empty ids")]
+    for ok, key, value, expected in checks:
+        if not ok:
+            raise ConfigError(f"chirps: {key} = {value!r}, expected {expected}")
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FgslamError(f"{out}: exists and is not an empty folder, expected a new folder for the kit")
+
+    # 1. the bank, and how much each chirp leaks into the others' matched filters
+    chirps = design_bank(n_speakers, (lo, hi), chirp_s, taper, design=design)
+    xt = cross_talk_db(chirps, fs_hz)
+    worst_db = float(np.max(xt[~np.eye(n_speakers, dtype=bool)], initial=-np.inf))
+    # 2. the design's known weak points, said before anything is played
+    sweep_hz = min(abs(c.f1_hz - c.f0_hz) for c in chirps)
+    if sweep_hz < NARROW_CHIRP_HZ:
+        log.warning("each chirp sweeps %.0f Hz: below ~%.0f Hz echoes cost timing accuracy several-fold in "
+                    "reverberant rooms; use fewer speakers or a wider band (docs/frontend.md, 'Known limits')",
+                    sweep_hz, NARROW_CHIRP_HZ)
+    if rt60_s is not None and period_s < rt60_s / 2:
+        log.warning("period %.3g s is shorter than RT60 / 2 = %.3g s: the earlier rounds' echoes of the same "
+                    "chirps will limit the timing (docs/frontend.md, 'Echoes of earlier rounds')",
+                    period_s, rt60_s / 2)
+    # 3. the tracks: each chirp at the start of every period, a whole number of periods long
+    n_periods = int(np.ceil(loop_s / period_s - 1e-9))
+    try:
+        tracks = np.stack([emission_track(c, fs_hz, period_s, n_periods) for c in chirps], axis=1)
+    except ValueError as exc:  # (a period of a fractional number of samples)
+        raise ConfigError(f"chirps: {exc}") from None
+    tracks *= level / np.max(np.abs(tracks), axis=0)
+    # 4. the files, and the dataset.toml the recording will need
+    ds = Dataset(name=out.name, dimension=dimension, speakers=[Speaker(id=i, chirp=c) for i, c in zip(ids, chirps)],
+                 audio=Audio(path=Path("audio.flac"), file="audio.flac"),
+                 emission=Emission(period_s=period_s, first_s=None, clock="stable"))
+    with atomic_dir(out) as tmp:
+        sf.write(str(tmp / PLAY_ALL), tracks, fs_hz, subtype="PCM_24")
+        for j, sid in enumerate(ids):
+            sf.write(str(tmp / f"play_{sid}.wav"), tracks[:, j], fs_hz, subtype="PCM_24")
+        (tmp / "dataset.toml").write_text(_HEADER.format(play_all=PLAY_ALL, name=out) + "\n"
+                                          + tomli_w.dumps(dataset_toml(ds)), encoding="utf-8")
+    log.info("%s: %d speakers, %d periods of %.3g s at %d Hz, worst cross-talk %.1f dB", out, n_speakers,
+             n_periods, period_s, fs_hz, worst_db)
+    return Kit(out, ids, chirps, worst_db, n_periods)
