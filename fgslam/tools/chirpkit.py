@@ -2,7 +2,8 @@
 
 ``fgslam chirps`` writes it. Each speaker plays its own track (or one channel of
 the multichannel file), all started together; the microphone's recording, saved
-into the kit folder as ``audio.flac``, makes the folder a dataset.
+into the kit folder as ``audio.flac``, makes the folder a dataset (and ``fgslam
+online KIT --input DEVICE`` runs live from its dataset.toml alone).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ _HEADER = """\
 # one per speaker), record the microphone into audio.flac in this folder (any format
 # soundfile reads; then change audio.file), add the positions you know ([[speakers]]
 # position = [...]) and, optionally, first_s under [emission]; then 'fgslam run {name}'.
+# Live instead: 'fgslam online {name} --input DEVICE --out DIR' (only this file is read).
 """
 
 
