@@ -19,7 +19,7 @@ import tomli_w
 from fgslam.errors import ConfigError, FgslamError
 from fgslam.tools.atomic import atomic_dir
 from fgslam.tools.dataset import Audio, Chirp, Dataset, Emission, Speaker, dataset_toml
-from frontend.chirps import DESIGNS, cross_talk_db, design_bank, emission_track
+from frontend.chirps import DEFAULT_BAND_HZ, DESIGNS, cross_talk_db, design_bank, emission_track
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ class Kit:
     n_periods: int
 
 
-def write_kit(out: str | Path, n_speakers: int, band_hz: tuple[float, float] = (16500.0, 23500.0),
+def write_kit(out: str | Path, n_speakers: int, band_hz: tuple[float, float] = DEFAULT_BAND_HZ,
               chirp_s: float = 0.030, taper: float = 0.2, design: str = "subbands", fs_hz: int = 48000,
               period_s: float = 0.1, loop_s: float = 60.0, level: float = 0.5, dimension: int = 2,
               ids: list[str] | None = None, rt60_s: float | None = None) -> Kit:
