@@ -33,9 +33,10 @@ _HEADER = """\
 # tracks together ({play_all}: one channel per speaker in the order below, best from one
 # multichannel output, so that the speakers share a clock; separate players started together
 # (play_<id>.wav) keep a constant offset each ([graph] estimate_latency = true) but drift apart
-# at their clocks' ppm: 50 ppm is 1 m of range per minute), record the microphone into audio.flac in this folder (any format
-# soundfile reads; then change audio.file), add the positions you know ([[speakers]]
-# position = [...]) and, optionally, first_s under [emission]; then 'fgslam run {name}'.
+# at their clocks' ppm: 50 ppm is 1 m of range per minute). Record the microphone into
+# audio.flac in this folder (any format soundfile reads; then change audio.file), add the
+# positions you know ([[speakers]] position = [...]) and, optionally, first_s under
+# [emission]; then 'fgslam run {name}'.
 # Live instead: 'fgslam online {name} --input DEVICE --out DIR' (only this file is read).
 """
 
