@@ -99,6 +99,16 @@ def _power(x):
 
 
 @jit
+def power(z):
+    """``|z|^2`` of a complex array, (S, L) float (as ``z.real ** 2 + z.imag ** 2``, without its temporaries)."""
+    out = np.empty(z.shape)
+    for s in range(z.shape[0]):
+        for m in range(z.shape[1]):
+            out[s, m] = z[s, m].real ** 2 + z[s, m].imag ** 2
+    return out
+
+
+@jit
 def interp(x, xp, fp):
     """``np.interp(x, xp, fp)`` for one ``x`` (same arithmetic; ``xp`` increasing); ends held outside ``xp``."""
     n = xp.shape[0]
@@ -294,16 +304,21 @@ def median(x):
 
 
 @jit
-def clip_count(x, level):
-    """(number of samples with ``|x| >= level``, ``max |x|``) of a non-empty block of samples."""
-    n, peak = 0, 0.0
-    for v in x:
+def clip_count(x, level, out):
+    """(number of samples with ``|x| >= level``, ``max |x|``) of a non-empty block of samples, copied into ``out``.
+
+    The copy is the same pass over the block (fresh from the decoder, the block is read from memory once).
+    ``max |x|`` is NaN if some sample is NaN.
+    """
+    n, peak, nan = 0, 0.0, False
+    for i in range(x.shape[0]):
+        v = x[i]
+        out[i] = v
         a = abs(v)
-        if a >= level:
-            n += 1
-        if a > peak or np.isnan(a):
-            peak = a
-    return n, peak
+        n += a >= level
+        peak = a if a > peak else peak  # (a select, no branch)
+        nan |= a != a
+    return n, np.nan if nan else peak
 
 
 # ---------------------------------------------------------------------------------------------- filter bank
@@ -403,28 +418,39 @@ def crosstalk_bound(env, leak, half_width, lo, hi):
     """
     n_spk, n = env.shape
     m0, m1 = max(lo.min(), 0), min(hi.max(), n)
-    near = np.empty(n)
     bound = np.zeros((n_spk, n))
-    queue = np.empty(n, dtype=np.int64)  # sliding-window maximum: indices of decreasing values
+    near = np.empty(n)
+    w = 2 * half_width + 1
     for i in range(n_spk):
-        head, tail, nxt = 0, 0, max(m0 - half_width, 0)
-        for m in range(m0, m1):
-            while nxt < n and nxt <= m + half_width:
-                while tail > head and env[i, queue[tail - 1]] <= env[i, nxt]:
-                    tail -= 1
-                queue[tail] = nxt
-                tail += 1
-                nxt += 1
-            while queue[head] < m - half_width:
-                head += 1
-            near[m] = env[i, queue[head]]
+        e = env[i]
+        # the sliding maximum, over chunks [c0, c1) of at most w lags: their windows share a core, so each
+        # window's maximum is the core's, a running maximum before it and one after it (van Herk / Gil-Werman,
+        # blocks aligned to the lags needed; branch-free: 1.6x faster than the monotone queue it replaced)
+        for c0 in range(m0, m1, w):
+            c1 = min(c0 + w, m1)
+            core_lo, core_hi = max(c1 - 1 - half_width, 0), min(c0 + half_width + 1, n)
+            core = e[core_lo]
+            for q in range(core_lo + 1, core_hi):
+                core = e[q] if e[q] > core else core
+            acc = core  # before the core: lags m - half_width .. core_lo, m from c1 - 1 down
+            for m in range(c1 - 1, c0 - 1, -1):
+                q = m - half_width
+                if q >= 0:
+                    acc = e[q] if e[q] > acc else acc
+                near[m] = acc
+            acc = core  # after the core: lags core_hi .. m + half_width, m from c0 up
+            for m in range(c0, c1):
+                q = m + half_width
+                if core_hi <= q < n:
+                    acc = e[q] if e[q] > acc else acc
+                near[m] = acc if acc > near[m] else near[m]
         for j in range(n_spk):
             if leak[i, j] == 0:
                 continue  # (0 adds nothing)
+            lij, b = leak[i, j], bound[j]
             for m in range(max(lo[j], 0), min(hi[j], n)):
-                v = leak[i, j] * near[m]
-                if v > bound[j, m]:
-                    bound[j, m] = v
+                v = lij * near[m]
+                b[m] = v if v > b[m] else b[m]
     return bound
 
 

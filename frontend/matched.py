@@ -123,8 +123,7 @@ class MatchedFilterBank:
         self.cross_talk = self._cross_talk(chirps)
         self._complex_tables(spectra)
         # half width of the main lobe (to the first minimum of the widest template), decimated samples
-        whole = [self.template(j, np.arange(0, self.n_chirp_dec + 1)) for j in range(n_spk)]
-        self.main_lobe_dec = int(max(np.argmax(np.diff(f) > 0) for f in whole))
+        self.main_lobe_dec = max(self._first_rise(j) for j in range(n_spk))
 
     @property
     def n_speakers(self) -> int:
@@ -196,6 +195,18 @@ class MatchedFilterBank:
         w = self._own[j][used] * self._h[j][used] * self.decim  # the filter's response to its own chirp
         lag = np.asarray(lag_dec, dtype=np.float64)
         return kernels.spectrum_envelope(lag.ravel() * self.decim, k - k[0], w, self.nfft).reshape(lag.shape)
+
+    def _first_rise(self, j: int, chunk: int = 8) -> int:
+        """First integer lag after which speaker ``j``'s template envelope rises (its first minimum), 0 if it
+        does not within a chirp length: ``argmax(diff(template(j, 0 .. n_chirp_dec)) > 0)``, the template
+        computed ``chunk`` lags at a time up to the rise only (the main lobe is a few lags; a direct sum per lag)."""
+        f = np.zeros(0)
+        for start in range(0, self.n_chirp_dec + 1, chunk):
+            f = np.concatenate([f, self.template(j, np.arange(start, min(start + chunk, self.n_chirp_dec + 1)))])
+            rise = np.diff(f) > 0
+            if rise.any():
+                return int(np.argmax(rise))
+        return 0
 
     def _bias_table(self, fine: np.ndarray, n: int = 101) -> tuple[np.ndarray, np.ndarray]:
         """Parabola vertex -> true offset, from the template at the lags ``n / _FINE``, ``|n| <= _NEAR``."""
@@ -277,9 +288,9 @@ class MatchedFilterBank:
                                      self.main_lobe_dec, self._table_v, self._table_t)
         return [(tau[s, :n], amp[s, :n]) for s, n in enumerate(n_paths)]
 
-    def fit_first_paths(self, js: list[int], env: np.ndarray, z: np.ndarray, first: list[int], later: list[list[int]],
-                        max_paths: int, negligible: float, crosstalk_iterations: int, origin: int,
-                        leading_edge: bool = False) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    def fit_first_paths(self, js: list[int], env: np.ndarray, z: np.ndarray, first: list[int], later: np.ndarray,
+                        n_later: np.ndarray, max_paths: int, negligible: float, crosstalk_iterations: int, origin: int,
+                        leading_edge: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sub-sample timing of one round's first paths (one compiled call, :func:`frontend.kernels.fit_first_paths`).
 
         Each first path is fitted jointly with those of its ``later`` peaks (strongest first, at
@@ -297,8 +308,10 @@ class MatchedFilterBank:
             Envelope power and complex baseband correlation of every speaker.
         first : list of int
             First-path lags (indices into ``z``), one per speaker of ``js``.
-        later : list of list of int
-            Each first path's later peaks (lags), strongest first.
+        later : ndarray, (R, K) int64
+            Each first path's later peaks (lags), strongest first: the first ``n_later[r]`` of row ``r``
+            (as :class:`frontend.picking.Picks` holds them).
+        n_later : ndarray, (R,) int64
         max_paths : int
             Paths in a joint fit, the first path included.
         negligible : float
@@ -313,20 +326,18 @@ class MatchedFilterBank:
 
         Returns
         -------
-        dict
-            Speaker -> (tau (P,), amp (P,)): delays (decimated samples, indices into ``z``)
-            and complex amplitudes, first path first.
+        tau : ndarray, (R, P) float
+            Delays (decimated samples, indices into ``z``), first path first: the first ``n_paths[r]``
+            of row ``r`` (speaker ``js[r]``).
+        amp : ndarray, (R, P) complex
+            Their complex amplitudes.
+        n_paths : ndarray, (R,) int64
         """
-        n_later = np.array([len(q) for q in later], dtype=np.int64)
-        pad = np.zeros((len(js), max(1, int(n_later.max(initial=0)))), dtype=np.int64)
-        for r, q in enumerate(later):
-            pad[r, :len(q)] = q
-        tau, amp, n_paths = kernels.fit_first_paths(
-            np.asarray(js, dtype=np.int64), env, z, np.asarray(first, dtype=np.int64), pad, n_later, max(1, max_paths),
-            negligible, self.sidelobe, crosstalk_iterations, self.cross_talk, self.n_chirp_dec, self._has_x,
-            self._xstack, self._kc, int(origin), self.decim, self.nfft, leading_edge, self._ctab,
+        return kernels.fit_first_paths(
+            np.asarray(js, dtype=np.int64), env, z, np.asarray(first, dtype=np.int64), later, n_later,
+            max(1, max_paths), negligible, self.sidelobe, crosstalk_iterations, self.cross_talk, self.n_chirp_dec,
+            self._has_x, self._xstack, self._kc, int(origin), self.decim, self.nfft, leading_edge, self._ctab,
             self._tab_half, self._tab_step, self.main_lobe_dec, self._table_v, self._table_t)
-        return {j: (tau[r, :n_paths[r]], amp[r, :n_paths[r]]) for r, j in enumerate(js)}
 
     def split_first(self, j: int, z: np.ndarray, tau: np.ndarray, amp: np.ndarray, noise_power: float,
                     min_gain: float, min_power: float) -> float:

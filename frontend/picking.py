@@ -44,16 +44,28 @@ from frontend.config import FrontendConfig
 from frontend.matched import MatchedFilterBank
 
 
-class Pick(NamedTuple):
-    """A picked first path: ``index`` into the envelope, ``snr_db``, and ``rel_db`` (first / strongest)."""
+class Picks(NamedTuple):
+    """First-path picks of a round's speakers, one row per speaker picked (arrays, as the kernel returns them)."""
 
-    index: int
-    snr_db: float
-    rel_db: float
-    #: kept peaks after the first path within a chirp length, strongest first (for the multi-path fit)
-    later: list[int]
+    #: 1: a pick; 0: none (the floor was computed); -1: none, empty window (no floor)
+    status: np.ndarray
+    #: picked lag (index into the envelope)
+    index: np.ndarray
+    #: pick's power over the noise floor, dB
+    snr_db: np.ndarray
+    #: pick's power over the strongest peak, dB
+    rel_db: np.ndarray
     #: noise-floor power used
-    floor: float
+    floor: np.ndarray
+    #: the floor's median part and the level that bounded it (both valid where ``status >= 0``)
+    median: np.ndarray
+    level: np.ndarray
+    #: the pick is earlier than the prediction by more than the gate
+    jump: np.ndarray
+    #: (R, K) kept peaks after the first path within a chirp length, strongest first, the first
+    #: ``n_later[r]`` of row ``r`` (for the multi-path fit)
+    later: np.ndarray
+    n_later: np.ndarray
 
 
 class FirstPathPicker:
@@ -88,8 +100,7 @@ class FirstPathPicker:
         self._clean_margin = 10 ** (cfg.clean_margin_db / 10)
 
     def pick(self, js: list[int], env: np.ndarray, z: np.ndarray, bound: np.ndarray, lo: list[int], hi: list[int],
-             median: list[float], level: float, pred_s: list[float], gate_s: list[float], origin: int
-             ) -> list[tuple[Pick | None, bool, tuple[float, float] | None]]:
+             median: list[float], level: float, pred_s: list[float], gate_s: list[float], origin: int) -> Picks:
         """Pick speakers ``js``' first paths.
 
         Parameters
@@ -114,20 +125,13 @@ class FirstPathPicker:
 
         Returns
         -------
-        list of (Pick or None, jump, (median, level) or None)
-            ``jump``: the pick is earlier than the prediction by more than the gate; the floor's
-            median part and the level used (None when the window was empty).
+        Picks
+            One row per speaker of ``js``.
         """
         mf, cfg = self.mf, self.cfg
-        status, index, snr_db, rel_db, floor, med, lev, jump, later, n_later = kernels.pick_first_paths(
+        return Picks(*kernels.pick_first_paths(
             np.array(js, dtype=np.int64), env, z, bound, np.array(lo, dtype=np.int64), np.array(hi, dtype=np.int64),
             np.array(median), float(level), self.dyn, self._cfar[0], self._cfar[1], np.array(pred_s),
             np.array(gate_s), int(origin), self.dt_s, self.track_hw, self._expect, self.n_pre, self.lookback,
             mf.sidelobe, self._rel, self._sl_margin, cfg.clean_paths, self._clean_margin, self.max_later, mf._ctab,
-            mf._tab_half, mf._tab_step, mf.main_lobe_dec, mf._table_v, mf._table_t)
-        out = []
-        for a, st in enumerate(status.tolist()):
-            pick = Pick(int(index[a]), float(snr_db[a]), float(rel_db[a]), later[a, :n_later[a]].tolist(),
-                        float(floor[a])) if st == 1 else None
-            out.append((pick, bool(jump[a]), (float(med[a]), float(lev[a])) if st >= 0 else None))
-        return out
+            mf._tab_half, mf._tab_step, mf.main_lobe_dec, mf._table_v, mf._table_t))

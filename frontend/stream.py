@@ -43,7 +43,7 @@ from frontend import kernels
 from frontend.chirps import waveform
 from frontend.config import FrontendConfig
 from frontend.matched import MatchedFilterBank
-from frontend.picking import FirstPathPicker
+from frontend.picking import FirstPathPicker, Picks
 from frontend.rounds import Track, fold_phases, round_start_phase
 from frontend.synth import recording
 
@@ -71,6 +71,19 @@ class Arrival(NamedTuple):
     snr_db: float
     quality: float
     rel_db: float
+
+
+class _Plan(NamedTuple):
+    """What round ``k`` reads, from the tracks before it: search windows, predictions, audio needed."""
+
+    k: int
+    #: search window [lo, hi) per speaker, decimated stream lags
+    lo: list[int]
+    hi: list[int]
+    #: predicted arrival per speaker, s (NaN: not tracked)
+    pred_s: list[float]
+    #: decimated lag up to which the round needs the envelope (exclusive)
+    need: int
 
 
 class StreamingDetector:
@@ -113,6 +126,7 @@ class StreamingDetector:
         self._dt = dt
         self._lookback = int(round(cfg.first_path_window_s / dt))
         self._n_pre = int(round(cfg.floor_window_s / dt))
+        self._everyone = list(range(self.n_speakers))
         self._picker = FirstPathPicker(self.mf, cfg, dt, self._n_pre, 10 ** (-DYNAMIC_RANGE_DB / 10))
         # data needed after a window: later paths (a chirp length) and their main lobes for the fit
         self._ahead = self.mf.n_chirp_dec + self.mf.main_lobe_dec + 8
@@ -149,8 +163,8 @@ class StreamingDetector:
         self._misses = [0] * self.n_speakers  # rounds missed in a row
         self._pending: list[tuple[int, float] | None] = [None] * self.n_speakers  # unconfirmed jump
         self._next_k: int | None = None
-        self._cached: tuple[int, list[tuple[int, int]], int] | None = None  # next round: windows, need
-        self._last_center: tuple[int, float] | None = None
+        self._cached: _Plan | None = None  # the next round's plan
+        self._last_preds: tuple[int, list[float]] | None = None  # last round with picks: its predictions
         self.rounds_reported = 0
         self._grid_cap = 0  # fixed-grid lags below this are complete whatever the blocking (_noise_floor)
         self._level = 0.0  # envelope power of the loudest recent pick
@@ -180,7 +194,8 @@ class StreamingDetector:
         if self._valid_end is not None:
             raise RuntimeError("push() after flush()")
         if len(block):
-            clipped, peak = kernels.clip_count(block, self.cfg.clip_level)
+            # the block copied behind the kept audio in the pass that counts its clipped samples
+            clipped, peak = kernels.clip_count(block, self.cfg.clip_level, self._room(len(block)))
             if not math.isfinite(peak):  # (NaN or inf: a float WAV can hold them; the matched filter cannot)
                 i = self.samples_seen + int(np.flatnonzero(~np.isfinite(block))[0])
                 raise AudioError(f"sample {i} ({i / self.fs_hz:.3f} s) is {block[i - self.samples_seen]}, "
@@ -188,7 +203,7 @@ class StreamingDetector:
             self.clipped += clipped
             self.peak_abs = max(self.peak_abs, peak)
         self.samples_seen += len(block)
-        self._append(block)
+        self._audio = self._audio_buf[self._audio_off:self._audio_off + len(self._audio) + len(block)]
         out: list[Arrival] = []
         while self.samples_seen - self._buf_start >= self.mf.nfft:
             self._complete_segment()
@@ -204,16 +219,17 @@ class StreamingDetector:
                 self._complete_segment()
         return self._advance()
 
-    def _append(self, block: np.ndarray) -> None:
-        """``block`` appended to the kept audio (moved to the buffer's front, or a buffer twice as large, if full)."""
-        n_kept, n = len(self._audio), len(block)
+    def _room(self, n: int) -> np.ndarray:
+        """Buffer space for ``n`` samples after the kept audio (moved to the buffer's front, or a buffer twice as
+        large, if full); the caller fills it, then extends the kept audio over it."""
+        n_kept = len(self._audio)
         if self._audio_off + n_kept + n > len(self._audio_buf):
             buf = self._audio_buf if 2 * (n_kept + n) <= len(self._audio_buf) else np.empty(2 * (n_kept + n))
             buf[:n_kept] = self._audio
             self._audio_buf, self._audio_off = buf, 0
+            self._audio = buf[:n_kept]
         end = self._audio_off + n_kept
-        self._audio_buf[end:end + n] = block
-        self._audio = self._audio_buf[self._audio_off:end + n]
+        return self._audio_buf[end:end + n]
 
     def _samples(self, start: int) -> np.ndarray:
         """``nfft`` stream samples from ``start`` (zeros past the end of the stream)."""
@@ -279,7 +295,10 @@ class StreamingDetector:
         own = z[:, max(0, lo - seg0):hi - seg0]
         if lo >= seg0:
             return own
-        return np.concatenate([self._grid(lo, seg0), own], axis=1)
+        # (into a view of a wider array, non-contiguous as the slice above: the kernels then see one array
+        # type; a contiguous one made numba load a second specialisation of each, ~50 ms once per process)
+        out = np.empty((self.n_speakers, hi - lo + 1), dtype=np.complex128)[:, :hi - lo]
+        return np.concatenate([self._grid(lo, seg0), own], axis=1, out=out)
 
     def _trim(self, keep_from: int) -> None:
         self._env_start = max(self._env_start, keep_from)
@@ -315,15 +334,14 @@ class StreamingDetector:
                 if not self._acquire(finished):
                     break
                 continue
-            if self._cached is None or self._cached[0] != self._next_k:
-                windows = self._windows(self._next_k)
-                self._cached = (self._next_k, windows, self._need(self._next_k, windows))
-            _, windows, need = self._cached  # (the tracks change only when a round is processed)
-            if not finished and not self._ready(need):
+            if self._cached is None or self._cached.k != self._next_k:
+                self._cached = self._plan(self._next_k)
+            plan = self._cached  # (the tracks change only when a round is processed)
+            if not finished and not self._ready(plan.need):
                 break
-            if finished and min(lo for lo, _ in windows) >= self._env_end:
+            if finished and min(plan.lo) >= self._env_end:
                 break  # this round is past the end of the recording
-            out += self._process_round(self._next_k, windows, need)  # (sets the next round's windows)
+            out += self._process_round(plan)  # (plans the next round)
         return out
 
     def _acquire(self, finished: bool) -> bool:
@@ -359,8 +377,9 @@ class StreamingDetector:
         first_t = t0 + np.mod(start_phase - t0, self.period_s)
         while first_t - self.period_s + reach >= max(t0, self._env_start * self._dt):
             first_t -= self.period_s
-        if self._last_center is not None:  # re-acquisition: continue the count
-            k_prev, t_prev = self._last_center
+        if self._last_preds is not None:  # re-acquisition: continue the count from the predictions' median
+            k_prev, preds = self._last_preds
+            t_prev = _median_of(preds)
             k = k_prev + int(round((first_t - t_prev) / self.period_s))
         else:
             anchor = self.first_s if self.first_s is not None else np.mod(first_t, self.period_s)
@@ -374,143 +393,139 @@ class StreamingDetector:
         log.debug("acquired %d of %d speakers at %.3f s, first round %d", ok.sum(), self.n_speakers, first_t, k)
         return True
 
-    def _need(self, k: int, windows: list[tuple[int, int]]) -> int:
-        """Decimated lag up to which round ``k`` needs the envelope (exclusive).
+    def _plan(self, k: int) -> _Plan:
+        """Round ``k``'s search windows, predictions and audio need, from the tracks.
 
-        A speaker tracked last round: ``lookahead_s`` after its prediction (its arrival may be
-        late by the late gate only); else its whole window plus a chirp length (later paths).
+        Window: the prediction +- the search half width, widened per missed round; an untracked
+        speaker searches around the others' median. Need: a speaker tracked last round needs
+        ``lookahead_s`` after its prediction (its arrival may be late by the late gate only); else its
+        whole window plus a chirp length (later paths).
         """
-        la = self.cfg.lookahead_s
-        need = []
-        for tr, (_, hi) in zip(self._tracks, windows):
-            n = hi + self._ahead
-            if tr is not None and tr.k == k - 1:
-                n = min(n, math.ceil((tr.predict(k) + la) / self._dt) + 1)
-            need.append(n)
-        return max(need)
-
-    def _windows(self, k: int) -> list[tuple[int, int]]:
-        """Search window [lo, hi) per speaker, decimated lags."""
-        cfg = self.cfg
-        preds = [tr.predict(k) for tr in self._tracks if tr is not None]
-        center = _median_of(preds)
-        out = []
-        for tr in self._tracks:
+        cfg, dt = self.cfg, self._dt
+        pred = [math.nan if tr is None else tr.predict(k) for tr in self._tracks]
+        center = _median_of([p for tr, p in zip(self._tracks, pred) if tr is not None]) if None in self._tracks \
+            else math.nan  # (only an untracked speaker's window needs it)
+        lo, hi, need = [], [], []
+        for tr, p in zip(self._tracks, pred):
             if tr is None:
                 c, hw = center, self._spread
             else:
-                c = tr.predict(k)
-                hw = min(self._hw0 + cfg.search_growth_s * max(0, k - tr.k - 1), self._spread)
-            out.append((math.floor((c - hw) / self._dt), math.ceil((c + hw) / self._dt) + 1))
-        return out
+                c, hw = p, min(self._hw0 + cfg.search_growth_s * max(0, k - tr.k - 1), self._spread)
+            lo.append(math.floor((c - hw) / dt))
+            hi.append(math.ceil((c + hw) / dt) + 1)
+            n = hi[-1] + self._ahead
+            if tr is not None and tr.k == k - 1:
+                n = min(n, math.ceil((p + cfg.lookahead_s) / dt) + 1)
+            need.append(n)
+        return _Plan(k, lo, hi, pred, max(need))
 
-    def _pick(self, js: list[int], k: int, spans: list[tuple[int, int]], region: np.ndarray, zreg: np.ndarray,
-              bound: np.ndarray, origin: int, level: float) -> list[tuple]:
-        """First-path picks of speakers ``js`` in their windows ``spans[j]`` of ``region`` (lag ``origin`` at index 0).
+    def _pick(self, js: list[int], plan: _Plan, lo: list[int], hi: list[int], region: np.ndarray, zreg: np.ndarray,
+              bound: np.ndarray, origin: int, level: float) -> Picks:
+        """First-path picks of speakers ``js`` in their windows ``[lo[j], hi[j])`` of ``region`` (lag ``origin`` at 0).
 
-        ``level``: the loudest recent pick's power (0: none yet). Returns per speaker (Pick or None,
-        jump, floor): ``jump`` when the pick is a direct path earlier than the track; ``floor`` =
-        (median floor, level used) or None when no floor was needed (:class:`frontend.picking.FirstPathPicker`).
+        ``level``: the loudest recent pick's power (0: none yet). One row per speaker of ``js``
+        (:class:`frontend.picking.FirstPathPicker`).
         """
         cfg, n = self.cfg, region.shape[1]
-        lo, hi, median, pred, gate = [], [], [], [], []
+        median, gate = [], []
         for j in js:
-            lo_j, hi_j = spans[j]
-            lo.append(lo_j)
-            hi.append(hi_j)
             # noise floor: median envelope power just before the window, where this speaker's own reverberation
             # has not started (the period median would count it as noise); the grid's floors where too few lags
-            lo_j, hi_j = max(lo_j, 1), min(hi_j, n - 1)
+            lo_j, hi_j = max(lo[j], 1), min(hi[j], n - 1)
             few = hi_j > lo_j and min(lo_j, self._n_pre) < 16
-            median.append(self._noise_floor(j, origin + lo_j, origin + hi_j) if few else np.nan)
+            median.append(self._noise_floor(j, origin + lo_j, origin + hi_j) if few else math.nan)
             tr = self._tracks[j]
-            pred.append(np.nan if tr is None else tr.predict(k))
-            gate.append(0.0 if tr is None else cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1))
-        return self._picker.pick(js, region, zreg, bound, lo, hi, median, level, pred, gate, origin)
+            gate.append(0.0 if tr is None else cfg.late_gate_s + cfg.late_gate_growth_s * (plan.k - tr.k - 1))
+        return self._picker.pick(js, region, zreg, bound, [lo[j] for j in js], [hi[j] for j in js], median, level,
+                                 [plan.pred_s[j] for j in js], gate, origin)
 
-    def _process_round(self, k: int, windows: list[tuple[int, int]], need: int) -> list[Arrival]:
-        """Process round ``k``: its windows (:meth:`_windows`), the envelope needed up to ``need`` (:meth:`_need`)."""
-        cfg = self.cfg
-        mf = self.mf
+    def _process_round(self, plan: _Plan) -> list[Arrival]:
+        """Process round ``plan.k`` (:meth:`_plan`)."""
+        cfg, mf, k = self.cfg, self.mf, plan.k
         base = self._env_start
-        self._grid_cap = self._round_segment(need)  # (see _noise_floor)
-        end = (need if self._valid_end is None else min(need, self._valid_end)) - base
-        lo_all = max(0, min(lo for lo, _ in windows) - self._lookback - self._n_pre - mf.n_chirp_dec - 2 - base)
-        hi_all = end
-        zreg = self._round_env(base + lo_all, base + hi_all, need)
-        region = zreg.real ** 2 + zreg.imag ** 2
-        origin = base + lo_all
-        spans = [(lo - origin, hi - origin) for lo, hi in windows]
+        self._grid_cap = self._round_segment(plan.need)  # (see _noise_floor)
+        end = plan.need if self._valid_end is None else min(plan.need, self._valid_end)
+        origin = base + max(0, min(plan.lo) - self._lookback - self._n_pre - mf.n_chirp_dec - 2 - base)
+        zreg = self._round_env(origin, end, plan.need)
+        region = kernels.power(zreg)
+        lo, hi = [x - origin for x in plan.lo], [x - origin for x in plan.hi]
         # cross-talk bound: other speakers' envelope (max over a chirp length) times their leakage into us,
         # where the picks look (each window and the lookback before it)
         bound = kernels.crosstalk_bound(region, self._leak, mf.n_chirp_dec,
-                                        np.array([lo - self._lookback for lo, _ in spans], dtype=np.int64),
-                                        np.array([hi for _, hi in spans], dtype=np.int64))
+                                        np.array(lo, dtype=np.int64) - self._lookback, np.array(hi, dtype=np.int64))
         # 1. first-path pick per speaker, gated against the track
         # (all speakers at once with the level before the round; a speaker whose floor the level raised
         # by an earlier speaker's pick changes is picked again -- only on noise-free input)
         level0 = self._level
-        batch = self._pick(list(range(self.n_speakers)), k, spans, region, zreg, bound, origin, level0)
+        picks = self._pick(self._everyone, plan, lo, hi, region, zreg, bound, origin, level0)
+        status, index, snr_db = picks.status.tolist(), picks.index.tolist(), picks.snr_db.tolist()
         dyn = 10 ** (-DYNAMIC_RANGE_DB / 10)
-        picks: dict[int, tuple] = {}
+        kept = []  # speakers with a pick
         for j in range(self.n_speakers):
-            pick, jump, used = batch[j]
-            if used is not None and self._level != level0:
-                median, level = used
+            if status[j] >= 0 and self._level != level0:
+                median, level = float(picks.median[j]), float(picks.level[j])
                 if max(median, (self._level or level) * dyn) != max(median, level * dyn):
-                    pick, jump, _ = self._pick([j], k, spans, region, zreg, bound, origin, self._level)[0]
-            if pick is None:
+                    again = self._pick([j], plan, lo, hi, region, zreg, bound, origin, self._level)
+                    for field, row in zip(picks, again):
+                        field[j] = row[0]
+                    status[j], index[j], snr_db[j] = int(again.status[0]), int(again.index[0]), float(again.snr_db[0])
+            if status[j] != 1:
                 self._misses[j] += 1
                 if self._tracks[j] is not None and self._misses[j] >= cfg.lost_after_rounds:
                     self._tracks[j] = None
                 continue
-            picks[j] = (pick, jump)
-            self._level = max(self._level, float(region[j, pick.index]))
+            kept.append(j)
+            self._level = max(self._level, float(region[j, index[j]]))
         # a round is only believed when one of its chirps clears the blind threshold: weaker picks
         # (track-before-detect) in a round of silence (dropped round, end of emission) are noise
-        if picks and max(p.snr_db for p, _ in picks.values()) < cfg.threshold_db:
-            for j in picks:
+        if kept and max(snr_db[j] for j in kept) < cfg.threshold_db:
+            for j in kept:
                 self._misses[j] += 1
-            picks = {}
+            kept = []
         # 2. sub-sample timing: joint fit of each first path with its strongest later paths, and
         # 3. the neighbours' fitted paths leaking through each filter removed (cross-talk), fit again
-        paths = {}
-        if picks:  # all speakers in one call
-            js = list(picks)
-            paths = mf.fit_first_paths(js, region, zreg, [picks[j][0].index for j in js],
-                                       [picks[j][0].later for j in js],
-                                       cfg.multipath_max_paths if cfg.multipath_fit else 1,
-                                       10 ** (cfg.negligible_db / 10), cfg.crosstalk_iterations, base + lo_all,
-                                       cfg.leading_edge)
+        first_tau = []  # first-path delay per speaker of kept, decimated lags from origin
+        if kept:  # all speakers in one call
+            rows = kept if len(kept) < self.n_speakers else slice(None)  # (a view, not a copy, for all)
+            tau, amp, n_paths = mf.fit_first_paths(kept, region, zreg, [index[j] for j in kept], picks.later[rows],
+                                                   picks.n_later[rows],
+                                                   cfg.multipath_max_paths if cfg.multipath_fit else 1,
+                                                   10 ** (cfg.negligible_db / 10), cfg.crosstalk_iterations, origin,
+                                                   cfg.leading_edge)
+            first_tau = tau[:, 0].tolist()
         self._level *= 0.99  # the level forgets over ~100 rounds
         # 4. a reflection inside the first path's main lobe: fit two paths there, keep the earlier
-        if cfg.split_gain_db is not None:
-            for j, (pick, _) in picks.items():
-                tau, amp = paths[j]
-                zj = mf.cancel_cross_talk(j, zreg[j], paths, base + lo_all) if cfg.crosstalk_iterations else zreg[j]
-                noise = pick.floor / np.log(2)  # median of exponential power = ln 2 * mean
-                tau = tau.copy()
-                tau[0] = mf.split_first(j, zj, tau, amp, noise, 10 ** (cfg.split_gain_db / 10),
-                                        pick.floor * 10 ** (cfg.track_threshold_db / 10))
-                paths[j] = (tau, amp)
+        if cfg.split_gain_db is not None and kept:
+            paths = {j: (tau[r, :n_paths[r]], amp[r, :n_paths[r]]) for r, j in enumerate(kept)}
+            for r, j in enumerate(kept):
+                t, a = paths[j]
+                zj = mf.cancel_cross_talk(j, zreg[j], paths, origin) if cfg.crosstalk_iterations else zreg[j]
+                floor = float(picks.floor[j])
+                noise = floor / np.log(2)  # median of exponential power = ln 2 * mean
+                t = t.copy()
+                t[0] = mf.split_first(j, zj, t, a, noise, 10 ** (cfg.split_gain_db / 10),
+                                      floor * 10 ** (cfg.track_threshold_db / 10))
+                paths[j] = (t, a)
+                first_tau[r] = float(t[0])
         # 5. arrivals, and the tracks updated
         out = []
         preds = {}
-        for j, (pick, jump) in picks.items():
-            t_s = (base + lo_all + paths[j][0][0]) * self._dt
+        rel_db, jump = picks.rel_db.tolist(), picks.jump.tolist()
+        for j, tau_j in zip(kept, first_tau):
+            t_s = (origin + tau_j) * self._dt
             tr = self._tracks[j]
             if tr is None:
                 self._tracks[j] = tr = Track(k - 1, t_s - self.period_s, self.period_s, cfg.alpha, cfg.beta,
                                              self._max_dev)
             preds[j] = tr.predict(k)
-            if jump:
+            if jump[j]:
                 # earlier than the track by more than the gate: a direct path the track missed, or a
                 # false pick; believed (and the track moved) only when the next round confirms it
                 pend = self._pending[j]
                 gate = cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1)
                 # never onto a pick that a neighbour's cross-talk could explain (it would pull the track)
-                clear = region[j, pick.index] >= bound[j, pick.index] * 10 ** (cfg.jump_crosstalk_db / 10)
-                confirmed = clear and (pick.snr_db >= cfg.threshold_db + cfg.jump_extra_db or (
+                clear = region[j, index[j]] >= bound[j, index[j]] * 10 ** (cfg.jump_crosstalk_db / 10)
+                confirmed = clear and (snr_db[j] >= cfg.threshold_db + cfg.jump_extra_db or (
                     pend is not None and k - pend[0] <= cfg.jump_confirm_rounds
                     and abs(t_s - (pend[1] + (k - pend[0]) * tr.rate_s)) <= gate))
                 self._pending[j] = (k, t_s)
@@ -523,25 +538,24 @@ class StreamingDetector:
             else:
                 innovation = tr.update(k, t_s)
             self._misses[j] = 0
-            quality = float(min(max((pick.snr_db - cfg.threshold_db) / 20.0, 0.0), 1.0)
-                            * np.exp(-0.5 * (innovation / self._hw0) ** 2))
+            quality = (min(max((snr_db[j] - cfg.threshold_db) / 20.0, 0.0), 1.0)
+                       * math.exp(-0.5 * (innovation / self._hw0) ** 2))
             if k >= 0:
-                out.append(Arrival(k, j, t_s, pick.snr_db, quality, pick.rel_db))
+                out.append(Arrival(k, j, t_s, snr_db[j], quality, rel_db[j]))
         if preds:
-            self._last_center = (k, _median_of(list(preds.values())))
-        if all(tr is None for tr in self._tracks):
+            self._last_preds = (k, list(preds.values()))
+        if self._tracks.count(None) == self.n_speakers:
             # every speaker lost: acquire again from here, continuing the round count
             self._next_k = None
             # (and at least a period after the last acquisition's span: rounds of a re-acquisition can fall
             # before the chirps it found, and when those are lost again the same span would be found forever)
-            self._acq_start = max(self._env_start, min(hi for _, hi in windows) - self._n_period,
+            self._acq_start = max(self._env_start, min(plan.hi) - self._n_period,
                                   self._acq_last + self._n_period)
             self._cached = None
             return out
         self._next_k = k + 1
-        nxt = self._windows(k + 1)
-        self._cached = (k + 1, nxt, self._need(k + 1, nxt))
-        keep = min(lo for lo, _ in nxt) - self._lookback - self._n_pre - mf.n_chirp_dec - self._n_period - 4
+        self._cached = nxt = self._plan(k + 1)
+        keep = min(nxt.lo) - self._lookback - self._n_pre - mf.n_chirp_dec - self._n_period - 4
         self._trim(min(max(self._env_start, keep), self._n_grid * self.mf.hop_dec))
         if out:
             self.rounds_reported += 1

@@ -137,7 +137,8 @@ def test_round_fit_equals_its_steps():
     first = [int(round(t * FS_HZ / mf.decim)) for t in truth]
     later = [[int(round((t + d) * FS_HZ / mf.decim)) for d in (0.002, 0.0045)] for t in truth]
     negligible = 1e-6
-    fused = mf.fit_first_paths([0, 1, 2, 3], env, z, first, later, 4, negligible, 1, 0)
+    tau, amp, n_paths = mf.fit_first_paths([0, 1, 2, 3], env, z, first, np.array(later), np.full(4, 2), 4, negligible, 1, 0)
+    fused = [(tau[j, :n_paths[j]], amp[j, :n_paths[j]]) for j in range(4)]
     # step by step: the later paths whose side lobes reach the first path, one fit per speaker ...
     peaks = [[c] + [q for q in ql if env[j, q] * mf.sidelobe[j, min(q - c, mf.sidelobe.shape[1] - 1)]
                     > negligible * env[j, c]] for j, (c, ql) in enumerate(zip(first, later))]
@@ -184,6 +185,15 @@ def test_kernels_equal_their_numpy_definitions():
     part = kernels.crosstalk_bound(env, leak, 60, lo, hi)
     inside = (np.arange(700) >= lo[:, None]) & (np.arange(700) < hi[:, None])
     assert np.array_equal(part[inside], full[inside]) and not part[~inside].any()
+    # windows wider than the lags, ties, several chunks of lags, windows past both ends
+    for n, half, lo in ((50, 60, [-5, 0, 10, 30]), (700, 3, [0, 5, 100, 600]), (700, 250, [-100, 0, 20, 650])):
+        env = np.round(rng.exponential(size=(4, n)), 1)
+        near = scipy.ndimage.maximum_filter1d(env, 2 * half + 1, axis=1, mode="nearest")
+        full = (leak[:, :, None] * near[:, None, :]).max(axis=0)
+        lo = np.array(lo)
+        part = kernels.crosstalk_bound(env, leak, half, lo, lo + n)
+        inside = (np.arange(n) >= lo[:, None]) & (np.arange(n) < lo[:, None] + n)
+        assert np.array_equal(part[inside], full[inside]) and not part[~inside].any()
     for n in (1, 2, 17, 240):
         x = np.round(rng.uniform(0, 5, n), 1)  # ties too
         assert kernels.median(x) == np.median(x)
