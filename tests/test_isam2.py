@@ -42,9 +42,9 @@ to be unique and close to the truth. Tolerances (physical units):
   (measured 0.14 mm; 22.6 mm when the iterations stopped on steps below 1 mm,
   short of the optimum), with the speakers within ``VS_BATCH_M`` of batch
   (0.3 mm) and every pose within ``NO_ODOMETRY_TRUTH_M`` = 3 cm of the truth
-  (measured 1.9 cm; 20 us timing noise, no odometry). Not 1 cm agreement with
-  batch on every pose there: two rounds of this run end in another optimum of
-  nearly the same cost, 23 mm apart (docs/backend.md, "Three seeds per case");
+  (measured 1.9 cm; 20 us timing noise, no odometry). Before the per-round
+  polish two rounds of this run ended in another optimum of nearly the same
+  cost, 23 mm from batch; with it every pose is within 1 cm (tests/test_polish.py);
 * the online session and ``solve_isam2`` run the same tracker: on the same
   arrivals every pose within ``SAME_LOOP_M`` = 5 mm (the session reads odometry
   only up to the stream time and builds each round's measurements alone, so
@@ -122,7 +122,8 @@ def test_finish_completes_the_iterations_with_lm(monkeypatch):
 
     monkeypatch.setattr(isam2.Isam2Tracker, "finish", keep)
     batch, est, ds = _no_odometry_echoes(2)
-    assert est.info["final_lm"] >= 1
+    # LM of every factor moved the estimate: the completion's, or the one after the polish (tests/test_polish.py)
+    assert est.info["final_lm"] + est.info["polished_rounds"] >= 1
     tracker, result = ended[0]
     again = tracker._solve_all(gtsam.Values(result), tracker.n_rounds, "test")
     assert largest_change(result, again) < FINISH_STEP_M

@@ -288,6 +288,13 @@ class Problem:
             self._noise_cache[key] = noise
         return noise
 
+    def arrival_sigma_m(self, m: np.ndarray) -> np.ndarray:
+        """Range sigma (M,) m of the arrivals ``m`` (M,) as :meth:`range_noise` builds their noise models."""
+        late = np.ones(len(m))
+        seen = m < len(self.late_scale)  # rounds added later: none yet
+        late[seen] = self.late_scale[m[seen]]
+        return self.speaker_sigma_m[self.rounds.speaker[m]] * np.round(self.arrival_scale[m] * late, 2)
+
     def bias_key(self, i: int, j: int) -> int:
         return C(i * self.J + j) if self.latency_free[j] else B(i)
 

@@ -793,22 +793,38 @@ def _irls_round(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m
     before it weigh every arrival alike (least squares), as that one does, and only
     repeated its step. Three iterations instead of seven or eight; within 1 um of
     :func:`localize` in most rounds, within 0.5 mm where an outlier arrival takes
-    another path through the robust weights.
+    another path through the robust weights. The iterations are :func:`irls_fit`'s.
     """
     d, n_arr = x0_m.shape[0], z_m.shape[0]
-    n = d + 1
-    u0 = np.empty(n)
+    u0 = np.empty(d + 1)
     u0[:d] = x0_m
     u0[d] = b0_m
-    u = u0.copy()
-    prior = np.full(n, 1.0 / sigma_x_m ** 2)
-    prior[d] = 1.0 / sigma_b_m ** 2
     start = 0
     if anneal:
         r0 = c_m  # the largest residual of the prediction, at least c_m
         for m in range(n_arr):
-            r0 = max(r0, abs(_dist(u, p_off_m, s_m, m, d) + b0_m - z_m[m]))
+            r0 = max(r0, abs(_dist(u0, p_off_m, s_m, m, d) + b0_m - z_m[m]))
         start = min(max(0, int(np.floor(np.log2(0.5 / r0)))), int(np.ceil(np.log2(0.5 / c_m))))
+    return irls_fit(u0.copy(), u0, _diagonal_prior(d, sigma_x_m, sigma_b_m), p_off_m, z_m, s_m, np.ones(n_arr),
+                    kernel, c_m, sigma_m, anneal, start, iterations)
+
+
+@jit
+def irls_fit(u, u0, prior, p_off_m, z_m, s_m, q_m, kernel, c_m, sigma_m, anneal=False, start=0, iterations=15,
+             tol_m=1e-6):
+    """Robust Gauss-Newton (IRLS) of one round's position and offset from ``u`` (d + 1,), 0.3 m trust region.
+
+    The cost is :func:`fit_cost`'s: the round's arrivals (microphone offsets
+    ``p_off_m`` (M, d), ranges ``z_m`` (M,), speakers ``s_m`` (M, d)), arrival m with
+    sigma ``sigma_m * q_m[m]`` and kernel width ``c_m * q_m[m]`` (``kernel``: 0 none,
+    1 Huber, 2 Cauchy), plus the Gaussian prior ``0.5 (u - u0)' prior (u - u0)``
+    (``prior`` the (d + 1, d + 1) precision). ``anneal``: the Huber width halves from
+    0.5 m over iterations ``start, start + 1, ...`` down to ``c_m``
+    (:func:`_irls_round`). Stops when no step exceeds ``tol_m``; returns the fit (d + 1,).
+    """
+    d, n_arr = u0.shape[0] - 1, z_m.shape[0]
+    n = d + 1
+    u = u.copy()
     jac = np.ones(n)
     h = np.empty((n, n))
     g = np.empty(n)
@@ -821,22 +837,31 @@ def _irls_round(p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c_m
             for a in range(d):
                 jac[a] = (u[a] + p_off_m[m, a] - s_m[m, a]) / dist
             res = dist + u[d] - z_m[m]
-            w = _weight(res, kernel, scale) / sigma_m ** 2
+            w = _weight(res, kernel, scale * q_m[m]) / (sigma_m * q_m[m]) ** 2
             for a in range(n):
                 g[a] += w * jac[a] * res
                 for c in range(n):
                     h[a, c] += w * jac[a] * jac[c]
-        for a in range(n):
-            h[a, a] += prior[a]
-        step = np.linalg.solve(h, -prior * (u - u0) - g)
+        h += prior
+        step = np.linalg.solve(h, -(prior @ (u - u0)) - g)
         # trust region: at most 0.3 m per iteration, so a far prediction cannot jump to another basin
         norm = np.sqrt(np.sum(step * step))
         if norm > 0.3:
             step *= 0.3 / norm
         u += step
-        if np.abs(step).max() < 1e-6 and scale == c_m:
+        if np.abs(step).max() < tol_m and scale == c_m:
             break
     return u
+
+
+@jit
+def _diagonal_prior(d, sigma_x_m, sigma_b_m):
+    """Precision (d + 1, d + 1) of independent priors on a round's position (``sigma_x_m``) and offset."""
+    prior = np.zeros((d + 1, d + 1))
+    for a in range(d):
+        prior[a, a] = 1.0 / sigma_x_m ** 2
+    prior[d, d] = 1.0 / sigma_b_m ** 2
+    return prior
 
 
 @jit
@@ -862,16 +887,29 @@ def _weight(res, kernel, c):
 def _round_cost(u, p_off_m, z_m, s_m, x0_m, b0_m, sigma_x_m, sigma_b_m, kernel, c, sigma_m):
     """Cost of one round's fit ``u`` (d + 1,): the arrivals' robust loss (GTSAM's) plus the prior's."""
     d = x0_m.shape[0]
+    u0 = np.empty(d + 1)
+    u0[:d] = x0_m
+    u0[d] = b0_m
+    return fit_cost(u, u0, _diagonal_prior(d, sigma_x_m, sigma_b_m), p_off_m, z_m, s_m, np.ones(z_m.shape[0]),
+                    kernel, c, sigma_m)
+
+
+@jit
+def fit_cost(u, u0, prior, p_off_m, z_m, s_m, q_m, kernel, c, sigma_m):
+    """Cost of one round's fit ``u`` (d + 1,) (arguments as :func:`irls_fit`): each arrival's robust loss as
+    GTSAM's ``Robust`` noise model has it (whitened by its sigma ``sigma_m * q_m[m]``, kernel width ``c`` sigmas
+    given as ``c * q_m[m]`` m), plus ``0.5 (u - u0)' prior (u - u0)``."""
+    d = u0.shape[0] - 1
     cost = 0.0
     for m in range(z_m.shape[0]):
         r = _dist(u, p_off_m, s_m, m, d) + u[d] - z_m[m]
-        if kernel == 1 and abs(r) > c:
-            rho = c * abs(r) - 0.5 * c * c
+        cm = c * q_m[m]
+        if kernel == 1 and abs(r) > cm:
+            rho = cm * abs(r) - 0.5 * cm * cm
         elif kernel == 2:
-            rho = 0.5 * c * c * np.log1p((r / c) ** 2)
+            rho = 0.5 * cm * cm * np.log1p((r / cm) ** 2)
         else:
             rho = 0.5 * r * r
-        cost += rho / sigma_m ** 2
-    for a in range(d):
-        cost += 0.5 * (u[a] - x0_m[a]) ** 2 / sigma_x_m ** 2
-    return cost + 0.5 * (u[d] - b0_m) ** 2 / sigma_b_m ** 2
+        cost += rho / (sigma_m * q_m[m]) ** 2
+    e = u - u0
+    return cost + 0.5 * (e @ (prior @ e))

@@ -42,6 +42,7 @@ from fgslam.backend.init import InitConfig, initialize_window, predict_round, pr
 from fgslam.backend.measurements import Columns
 from fgslam.backend.mirror import EXPLORE_CONVERGED_M, clearly_not_flat, resolve_mirrors, warn_ambiguous
 from fgslam.backend.optimize import largest_change, levenberg_marquardt
+from fgslam.backend.polish import polish_rounds
 from fgslam.errors import ConfigError, SolverError
 
 log = logging.getLogger(__name__)
@@ -249,6 +250,8 @@ class Isam2Tracker:
         self.refit_passes = 0
         self.final_iterations_run = 0  # forced relinearisations run by :meth:`finish`
         self.final_lm = 0  # finish and refit passes: LM of every factor that moved the estimate (:meth:`_complete`)
+        self.polished_rounds = 0  # rounds the finish's polish moved (:func:`~fgslam.backend.polish.polish_rounds`)
+        self._unpolished = True  # the model changed since the last polish
         self.mirror_moves = 0  # speakers moved to the mirror side of the path (:meth:`_check_mirrors`)
         self.mirror_resolves = 0  # restarts at a batch solve of every round so far after a mirror move
         self._mirror_next_s = np.inf  # round time of the next mirror check, s
@@ -475,7 +478,9 @@ class Isam2Tracker:
         within-round motion is taken from the estimate, the refit's pass 0, as
         there); the noise model is
         refitted there as the batch does next
-        (:meth:`refit_noise`), and iSAM2 iterates to convergence again. Fixed
+        (:meth:`refit_noise`), and iSAM2 iterates to convergence again; without
+        odometry the estimate is polished (:meth:`_polish`) before each noise fit
+        and at the end, where the batch polishes its solution. Fixed
         lag, before and after the refit: when a speaker has moved more than
         ``STALE_LINEARIZATION_M`` from the linearisation point the marginal
         prior fixed it at, everything is re-solved in batch
@@ -504,6 +509,8 @@ class Isam2Tracker:
         self.refit_passes += self.refit_noise(range(first, refit_passes(self.problem)))
         self.final_resolves += self._relinearize_stale(n)
         result = self._complete(self._converge(), n)
+        if self._unpolished and self._polish(n):  # (after a refit pass that kept the model: polished already)
+            result = self.isam.calculateEstimate()
         if self.lag_s > 0:
             return self.current(self.st, n, result)
         for _ in range(self.acfg.final_relinearizations):
@@ -561,6 +568,19 @@ class Isam2Tracker:
         self.final_lm += 1
         self._restart(solved, n)
         return solved
+
+    def _polish(self, n: int) -> bool:
+        """Without odometry: each round (and pair of neighbours) of the estimate re-solved alone from several
+        starts (:func:`~fgslam.backend.polish.polish_rounds`), as the batch does before each model fit and at
+        its end; where rounds moved, LM of every factor from there and the solver restarted at its optimum.
+        Whether any moved (``info["polished_rounds"]`` counts them)."""
+        cur = self.current(self.st, n)
+        polished, moved = polish_rounds(self.problem, self.graph_all, cur, n)
+        self.polished_rounds += len(moved)
+        self._unpolished = False
+        if moved:
+            self._restart(self._solve_all(polished, n, "iSAM2 finish (polish)"), n)
+        return bool(moved)
 
     def _converge(self) -> gtsam.Values:
         """iSAM2's own iterations until no coordinate moves by more than ``CONVERGED_M``; the estimate.
@@ -629,10 +649,13 @@ class Isam2Tracker:
         problem, n = self.problem, self.n_rounds
         passes = 0
         for p in which if which is not None else range(refit_passes(problem)):
+            if p >= int(not problem.has_odometry):  # each noise fit where the batch fits it: at the polished optimum
+                self._polish(n)
             st = problem.state(self.current(self.st, n), n, self.st)
             if not refit_model(problem, st, n, p):
                 break
             passes += 1
+            self._unpolished = True
             est = self.isam.calculateEstimate()
             rounds = [i for i in sorted(self._arrival_idx) if i < n]
             live = [i for i in rounds if est.exists(X(i))]
@@ -972,6 +995,7 @@ class Isam2Tracker:
                 "tracking_resolves": self.tracking_resolves, "relinearized_variables": self.relinearized,
                 "final_huber_passes": self.final_huber_passes, "huber_detour_rejected": self.huber_detour_rejected,
                 "final_iterations": self.final_iterations_run, "final_lm": self.final_lm,
+                "polished_rounds": self.polished_rounds,
                 "mirror_moves": self.mirror_moves, "mirror_resolves": self.mirror_resolves, **self.mirror_info,
                 **update_stats(self.update_ms),
                 "update_cpu_ms": update_stats(self.update_cpu_ms)["update_ms"],

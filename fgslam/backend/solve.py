@@ -24,6 +24,7 @@ from fgslam.backend.isam2 import (CONVERGED_M, Isam2Config, Isam2Tracker, bootst
 from fgslam.backend.measurements import build_rounds
 from fgslam.backend.mirror import EXPLORE_CONVERGED_M, resolve_mirrors, warn_ambiguous
 from fgslam.backend.optimize import levenberg_marquardt
+from fgslam.backend.polish import polish_rounds
 from fgslam.errors import SolverError
 from fgslam.estimate import Estimate
 from fgslam.tools.dataset import Dataset
@@ -104,7 +105,10 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     refitted from the residuals and the late-side kernel's weights are fitted
     (:meth:`Problem.fit_late_weights`); when that changes the model, LM runs
     again (with the motion from the track); then up to ``LATE_PASSES`` more
-    reweightings, each with LM. Every LM call iterates to convergence
+    reweightings, each with LM. Without odometry, before each fit of the noise model and at the end, every
+    round (and pair of neighbours) is re-solved alone from several starts and LM runs from there where any
+    moved (:func:`~fgslam.backend.polish.polish_rounds`, ``info["polished_rounds"]``), at the same places as
+    the iSAM2 finish, so that both end in the same optimum. Every LM call iterates to convergence
     (``CONVERGED_M``). Returns the final graph, the solution, it as a :class:`State`, and the LM info
     (with ``build_s``, the time spent building graphs).
     """
@@ -126,6 +130,7 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     graph = problem.batch_graph(frame, K)
     t_build = time.perf_counter() - tb
     result, info = lm(graph, values)
+    info["polished_rounds"] = 0
     final = problem.state(result, K, frame)
     # a speaker on the wrong side of a flat path: the graph solved again from its mirror side
     result, moved, ambiguous = resolve_mirrors(
@@ -136,11 +141,22 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     if moved:  # the mirror side's solve stopped at 1 cm: on to the optimum
         result, final = again(graph, result)
 
+    def polish() -> None:
+        # without odometry single rounds (or two neighbours) have near-tie optima: each re-solved alone from
+        # several starts, the lowest kept, then LM of every factor from there (the iSAM2 finish does the same)
+        nonlocal result, final
+        polished, moved = polish_rounds(problem, graph, result, K)
+        info["polished_rounds"] += len(moved)
+        if moved:
+            result, final = again(graph, polished)
+
     def refit(p: int) -> bool:
-        # pass p of the model refit at the solution (without odometry pass 0 is the motion within each round
-        # from the solved track, constant velocity; then per-speaker noise from the residuals (first fit), the
-        # late-side kernel's weights); when the model changed, the graph built anew and solved again
+        # pass p of the model refit at the (polished) solution (without odometry pass 0 is the motion within
+        # each round from the solved track, constant velocity; then per-speaker noise from the residuals (first
+        # fit), the late-side kernel's weights); when the model changed, the graph built anew and solved again
         nonlocal graph, result, final, t_build
+        if p >= int(not problem.has_odometry):  # before each fit of the noise model (not the motion pass)
+            polish()
         if not refit_model(problem, final, None, p):
             return False
         problem.velocity_offsets(final, 0, K)
@@ -176,7 +192,9 @@ def batch_refine(problem: Problem, frame: State, values: gtsam.Values, gcfg: Gra
     info["huber_detour_rejected"] = rejected
     for p in range(first, refit_passes(problem)):
         if not refit(p):
-            break
+            break  # (the model stayed: the solution is the polished one)
+    else:
+        polish()
     info["build_s"] = t_build
     return graph, result, final, info
 
