@@ -25,7 +25,8 @@ def add_parser(sub) -> None:
                                    "per speaker) and the dataset.toml of the recording to come. Play the tracks "
                                    "together, record the microphone into OUT/audio.flac, add the speaker "
                                    "positions you know, then 'fgslam run OUT' (or, live, 'fgslam online OUT --input DEVICE'). Design rules: period >= RT60 / 2, "
-                                   "and at least ~1.5 kHz of sweep per chirp (docs/frontend.md).",
+                                   "at least ~1.5 kHz of sweep per chirp, and speakers about 1 m or more from "
+                                   "the floor and the ceiling (docs/frontend.md, 'Known limits').",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("speakers", metavar="N", type=int, help="number of speakers")
     p.add_argument("out", metavar="OUT", type=out_path, help="new folder to write (must not exist, or be empty)")
