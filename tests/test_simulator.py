@@ -99,9 +99,24 @@ def test_bad_scenarios_refused(tmp_path):
         Scenario(band_hz=[16000.0, 30000.0])
     with pytest.raises(ConfigError, match="known_speakers"):
         Scenario(speakers=2, known_speakers=3)
+    with pytest.raises(ConfigError, match=r"speaker_heights_m\[1\] = 3.0, expected a height"):
+        Scenario(dimension=3, speaker_heights_m=[1.0, 3.0])
     with pytest.raises(ConfigError, match="too short for a"):
         simulate(Scenario(rt60_s=0.05, duration_s=1.0), tmp_path / "short", progress=False)
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "x").write_text("x")
     with pytest.raises(FgslamError, match="exists and is not an empty folder"):
         simulate(Scenario(duration_s=1.0), tmp_path / "full", progress=False)
+
+
+def test_3d_speaker_heights():
+    """3D speakers alternate between the given heights (+-0.1 m), by default 0.4 m from floor and ceiling."""
+    from fgslam.sim.simulate import place_speakers
+
+    room = [8.0, 6.0, 3.0]
+    default = place_speakers(Scenario(dimension=3, speakers=6, room_m=room), np.random.default_rng(1))
+    assert np.all(np.abs(default[:, 2] - np.tile([0.4, 2.6], 3)) <= 0.1)
+    mid = place_speakers(Scenario(dimension=3, speakers=6, room_m=room, speaker_heights_m=[1.0, 2.0]),
+                         np.random.default_rng(1))
+    assert np.all(np.abs(mid[:, 2] - np.tile([1.0, 2.0], 3)) <= 0.1)
+    assert np.array_equal(mid[:, :2], default[:, :2])  # the same places on the walls

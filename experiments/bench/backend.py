@@ -2,7 +2,9 @@
 
 Cases: simulated 2D rooms (6 m x 4.5 m x 3 m; RT60 0.15-0.5 s, SNR 5-20 dB, 4-6
 speakers, with and without 0.3 ms output latencies, with and without odometry)
-and the 3D hall (8 m x 6 m x 3 m, 6 speakers, RT60 0.5 s). Each dataset goes
+and the 3D hall (8 m x 6 m x 3 m, 6 speakers, RT60 0.5 s), also set up by the
+README's rules (``3d-hall-6spk-rt0.5-setup``: 13-23.5 kHz, a 0.25 s period, speakers
+1 m from the floor and the ceiling; as many rounds as the others). Each dataset goes
 through the frontend (``frontend.pipeline.detect``) and then both backends; no
 ground truth is used except to score. Printed per case: speaker error (median,
 max), trajectory RMSE (raw, and after rigid alignment), batch time, iSAM2
@@ -79,7 +81,11 @@ class Case:
     odometry: bool = True
     known_speakers: int = 1
     seed: int = 1
-    period_s: float = Scenario.period_s  # emission period (the simulator's default)
+    #: emission period; None: the run's (``--period-s``, default the simulator's 0.1 s). A case with its own
+    #: period runs as many rounds as the others (its recording is longer or shorter by the ratio)
+    period_s: float | None = None
+    band_hz: tuple[float, float] | None = None  # chirp band (None: the simulator's 16.5-23.5 kHz)
+    speaker_heights_m: tuple[float, ...] = ()  # 3D speaker heights (empty: the simulator's, 0.4 m from floor/ceiling)
 
 
 CASES = [
@@ -91,6 +97,10 @@ CASES = [
     Case("2d-5spk-rt0.5-snr5-noodo", rt60_s=0.5, snr_db=5, speakers=5, odometry=False, known_speakers=3),
     Case("2d-4spk-rt0.3-snr10-noodo-lat", rt60_s=0.3, snr_db=10, odometry=False, known_speakers=3, latency_ms=0.3),
     Case("3d-hall-6spk-rt0.5", dimension=3, rt60_s=0.5, snr_db=20, speakers=6),
+    # the same hall set up by the README's rules: 1.75 kHz per chirp, a period of RT60 / 2, speakers 1 m from
+    # the floor and the ceiling (docs/frontend.md, "Known limits")
+    Case("3d-hall-6spk-rt0.5-setup", dimension=3, rt60_s=0.5, snr_db=20, speakers=6, period_s=0.25,
+         band_hz=(13000.0, 23500.0), speaker_heights_m=(1.0, 2.0)),
 ]
 QUICK = ["2d-rt0.5-snr5", "3d-hall-6spk-rt0.5"]
 
@@ -103,9 +113,11 @@ def dataset(case: Case, duration_s: float):
     path = CACHE / f"be_{case.name}_d{duration_s:g}_s{case.seed}{'' if case.period_s == Scenario.period_s else f'_p{case.period_s:g}'}"
     if not (path / "dataset.toml").is_file():
         room = [8.0, 6.0, 3.0] if case.dimension == 3 else [6.0, 4.5, 3.0]
+        extra = {"band_hz": list(case.band_hz)} if case.band_hz else {}
         sc = Scenario(seed=case.seed, dimension=case.dimension, rt60_s=case.rt60_s, snr_db=case.snr_db,
                       speakers=case.speakers, room_m=room, duration_s=duration_s, latency_ms=case.latency_ms,
-                      odometry=case.odometry, known_speakers=case.known_speakers, period_s=case.period_s)
+                      odometry=case.odometry, known_speakers=case.known_speakers, period_s=case.period_s,
+                      speaker_heights_m=list(case.speaker_heights_m), **extra)
         simulate(sc, path, progress=False)
     ds = load_dataset(path)
     arrivals = path / "frontend_arrivals" / ARRIVALS
@@ -252,12 +264,13 @@ def main() -> None:
     if unknown:
         ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected names from: "
                  f"{', '.join(c.name for c in CASES)}")
-    cases = [replace(c, period_s=args.period_s) for c in CASES
+    cases = [c if c.period_s else replace(c, period_s=args.period_s) for c in CASES
              if (not args.quick or c.name in QUICK) and not args.no_cases and (not args.cases or c.name in args.cases)]
     source = "ground-truth arrivals (diagnostic)" if args.truth_arrivals else "end to end from audio"
     if cases:
         mode = "full iSAM2" if args.isam2_lag_s <= 0 else f"iSAM2 lag {args.isam2_lag_s:g} s"
-        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings, emission period {args.period_s:g} s, "
+        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings, emission period {args.period_s:g} s; "
+              "a case with its own period: as many rounds; "
               f"{mode}); {TARGETS}\n"
               "re-solves = batch re-solves inside iSAM2 at finish (fixed lag, stale linearisation or a noise refit "
               "after rounds were marginalised) + re-bootstraps after a failed update + mirror-check solves "
@@ -269,7 +282,8 @@ def main() -> None:
     seeds = args.seeds or ([1] if args.quick else [1, 2, 3])
     results = []
     for case, seed in [(c, s) for c in cases for s in seeds]:
-        r = run_case(replace(case, seed=seed), args.duration_s, args.truth_arrivals, args.isam2_lag_s)
+        r = run_case(replace(case, seed=seed), args.duration_s * case.period_s / args.period_s, args.truth_arrivals,
+                     args.isam2_lag_s)
         r["case"] = f"{case.name} s{seed}"
         results.append((case, r))
         u = {k: r["upd"].get(k, float("nan")) for k in ("median", "p95", "max")}  # nan: bootstrap only, no updates

@@ -45,7 +45,7 @@ def add_parser(sub) -> None:
             if typing.get_origin(inner) is list:
                 kw.update(type=_point, nargs="+", metavar="X,Y,Z")
             else:  # a fixed count (room x, y, z; band low, high): a positional after it is not swallowed
-                kw.update(type=float, nargs=len(f.default_factory()), metavar="V")
+                kw.update(type=float, nargs=len(f.default_factory()) or "+", metavar="V")
         else:
             base = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
             kw["type"] = base[0]

@@ -46,6 +46,10 @@ class Scenario:
     start_prior_sigma_m: float = _opt(0.05, "sigma in m of the [start] prior written from the true start; "
                                             "0 = write no start prior")
     speaker_margin_m: float = _opt(0.3, "distance of automatically placed speakers from the walls in m")
+    speaker_heights_m: list[float] = _list_opt([], "3D: heights in m that automatically placed speakers "
+                                                   "alternate between, each jittered by +-0.1 m (default: 0.4 m "
+                                                   "above the floor and below the ceiling; docs/frontend.md on "
+                                                   "the floor's echo of a speaker near it)")
     height_m: float = _opt(1.2, "height of speakers and microphone in 2D, m")
     band_hz: list[float] = _list_opt([16500.0, 23500.0], "chirp band low, high in Hz (disjoint sub-bands, "
                                                          "alternating up/down sweeps)")
@@ -97,6 +101,10 @@ class Scenario:
         for ok, key, expected in check:
             if not ok:
                 raise ConfigError(f"scenario: {key} = {getattr(self, key)!r}, expected {expected}")
+        for i, h in enumerate(self.speaker_heights_m):
+            if not 0.1 < h < self.room_m[2] - 0.1:
+                raise ConfigError(f"scenario: speaker_heights_m[{i}] = {h!r}, expected a height 0.1 m or more "
+                                  f"inside the room (0..{self.room_m[2]:g} m)")
         for i, p in enumerate(self.speaker_positions):
             if len(p) != 3 or not all(0 < x < r for x, r in zip(p, self.room_m)):
                 raise ConfigError(f"scenario: speaker_positions[{i}] = {p!r}, expected [x, y, z] inside the room")

@@ -48,7 +48,7 @@ def bank_digest(max_speakers: int = 8) -> str:
 def place_speakers(sc: Scenario, rng: np.random.Generator) -> np.ndarray:
     """Speakers spread evenly along the walls (jittered), (J, 3) m.
 
-    In 3D their heights alternate low and high so that the vertical is observable.
+    In 3D their heights alternate low and high (``speaker_heights_m``) so that the vertical is observable.
     """
     if sc.speaker_positions:
         return np.array(sc.speaker_positions, dtype=float)
@@ -57,6 +57,7 @@ def place_speakers(sc: Scenario, rng: np.random.Generator) -> np.ndarray:
     w, h = lx - 2 * m, ly - 2 * m
     perimeter = 2 * (w + h)
     step = perimeter / sc.speakers
+    heights = sc.speaker_heights_m or [0.4, lz - 0.4]
     out = []
     for j in range(sc.speakers):
         s = (j + 0.5) * step + rng.uniform(-0.15, 0.15) * step
@@ -69,7 +70,7 @@ def place_speakers(sc: Scenario, rng: np.random.Generator) -> np.ndarray:
             x, y = lx - m - (s - w - h), ly - m
         else:
             x, y = m, ly - m - (s - 2 * w - h)
-        z = sc.height_m if sc.dimension == 2 else (0.4 if j % 2 == 0 else lz - 0.4) + rng.uniform(-0.1, 0.1)
+        z = sc.height_m if sc.dimension == 2 else heights[j % len(heights)] + rng.uniform(-0.1, 0.1)
         out.append([x, y, z])
     return np.array(out)
 
