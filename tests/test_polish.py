@@ -84,3 +84,15 @@ def test_polish_lowers_the_cost_and_finds_a_pushed_round_again(no_odometry, monk
     q = back.atPose2(X(i))
     assert np.hypot(q.x() - p.x(), q.y() - p.y()) < BACK_M
 
+
+
+def test_unknown_clock_with_dropped_arrivals_solves():
+    """Rounds left with one arrival and no clock factor on their offset: the polish skips them instead of
+    solving an undetermined start (found in review: a LinAlgError traceback from ``fgslam run``)."""
+    ds, _ = make_dataset(SyntheticConfig(seed=1, duration_s=15.0, odometry=False, known_speakers=3, latency_ms=0.3,
+                                         outlier_rate=0.1, drop_rate=0.3, arrival_sigma_s=20e-6, clock="unknown"))
+    cfg = {"isam2": Isam2Config(progress=False)}  # as ``fgslam run`` solves it (the dataset's clock)
+    for est in (solve.solve_batch(ds, cfg), solve.solve_isam2(ds, cfg)):
+        truth = np.array([np.interp(est.t_s, ds.truth.trajectory.t_s, ds.truth.trajectory.position_m[:, a])
+                          for a in range(2)]).T
+        assert np.sqrt(np.mean(np.sum((est.position_m - truth) ** 2, axis=1))) < 0.10  # measured 5.0 cm (4.97 without the polish)

@@ -89,9 +89,16 @@ def polish_rounds(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: g
                 u = np.concatenate([np.append(st.position_m[r], st.bias_m[r]) for r in rounds])
                 u0, prior = _gaussian_prior(problem, links, out, rounds, st.yaw_rad)
                 arr = [_arrivals(problem, st, r) for r in rounds]
+                if min(len(a[1]) for a in arr) < 2:
+                    # a round of one arrival (or none) has no other optimum to find, and with an unknown clock
+                    # (no factor on its offset) leaving that arrival out determines nothing
+                    continue
                 bounds = np.cumsum([0] + [len(a[1]) for a in arr])
                 off, z, s, q = (np.concatenate([a[c] for a in arr]) for c in range(4))
-                best, drop = _polish_block(u, u0, prior, off, z, s, q, bounds, kernel, k)
+                try:
+                    best, drop = _polish_block(u, u0, prior, off, z, s, q, bounds, kernel, k)
+                except np.linalg.LinAlgError:  # a start its arrivals and prior do not determine: left as it is
+                    continue
                 if drop > POLISH_MARGIN:
                     if out is values:
                         out = gtsam.Values(values)
