@@ -21,7 +21,7 @@ class Comparison(NamedTuple):
     html_path: Path
     md_path: Path
     runs: int  #: runs attempted
-    failed: list[str]  #: the failed runs, "<backend> on <dataset>" (their reasons are in the report)
+    failed: list[str]  #: the failed runs, "<backend> on <dataset folder>" (their reasons are in the report)
 
 
 def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path | None = None,
@@ -55,7 +55,7 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
                 records.append(load_run(ds, backend, run_dir))
             except FgslamError as exc:
                 log.warning("%s on %s failed: %s", backend, ds.name, exc)
-                failed.append(f"{backend} on {ds.name}")
+                failed.append(f"{backend} on {folder}")  # (the folder: two datasets may share a name)
                 records.append(load_run(ds, backend, run_dir, error=str(exc)))
     html_path, md_path = write_report(records, out_dir)
     if latest:

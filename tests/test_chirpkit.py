@@ -66,6 +66,14 @@ def test_emission_track_is_the_chirp_every_period():
     (["4", "--period-s", "0.10001"], "expected a whole number"),
     (["2", "--ids", "A,A"], "ids = 'A,A', expected 2 different"),
     (["4", "--level", "2"], "level = 2.0"),
+    (["2", "--ids", "a/b,c"], "ids = 'a/b,c', expected ids of letters"),  # (they name files)
+    (["2", "--ids", "all,b"], "none 'all'"),  # (play_all.wav is the multichannel file)
+    (["4", "--loop-s", "inf"], "loop_s = inf"),
+    (["4", "--loop-s", "1e7"], "loop_s = 10000000.0"),
+    (["4", "--chirp-s", "1e-6"], "expected at least 16 samples"),
+    (["3000", "--loop-s", "0.1"], "speakers = 3000, expected few enough"),
+    (["4", "--rt60-s", "-1"], "rt60_s = -1.0"),
+    (["4", "--fs-hz", "0"], "fs_hz = 0, expected a sample rate"),
 ])
 def test_bad_kit_options_one_line(tmp_path, capsys, args, expected):
     out = tmp_path / "kit"
@@ -81,3 +89,10 @@ def test_kit_refuses_a_folder_in_use(tmp_path, capsys):
     assert main(["-q", "chirps", "4", str(tmp_path / "kit")]) == 2
     assert "not an empty folder" in capsys.readouterr().err
     assert [p.name for p in (tmp_path / "kit").iterdir()] == ["mine.txt"]
+
+
+def test_kit_folder_name_with_a_line_break_keeps_the_toml_valid(tmp_path):
+    import tomllib
+
+    write_kit(tmp_path / "odd\nname", 2, loop_s=0.2)
+    tomllib.loads((tmp_path / "odd\nname" / "dataset.toml").read_text())

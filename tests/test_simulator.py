@@ -101,6 +101,8 @@ def test_bad_scenarios_refused(tmp_path):
         Scenario(speakers=2, known_speakers=3)
     with pytest.raises(ConfigError, match=r"speaker_heights_m\[1\] = 3.0, expected a height"):
         Scenario(dimension=3, speaker_heights_m=[1.0, 3.0])
+    with pytest.raises(ConfigError, match="expected it only in 3D"):
+        Scenario(dimension=2, speaker_heights_m=[1.0, 2.0])
     with pytest.raises(ConfigError, match="too short for a"):
         simulate(Scenario(rt60_s=0.05, duration_s=1.0), tmp_path / "short", progress=False)
     (tmp_path / "full").mkdir()

@@ -101,6 +101,9 @@ class Scenario:
         for ok, key, expected in check:
             if not ok:
                 raise ConfigError(f"scenario: {key} = {getattr(self, key)!r}, expected {expected}")
+        if self.speaker_heights_m and (self.dimension == 2 or self.speaker_positions):
+            raise ConfigError(f"scenario: speaker_heights_m = {self.speaker_heights_m!r}, expected it only in 3D "
+                              "and without speaker_positions (2D speakers are at height_m; positions give z)")
         for i, h in enumerate(self.speaker_heights_m):
             if not 0.1 < h < self.room_m[2] - 0.1:
                 raise ConfigError(f"scenario: speaker_heights_m[{i}] = {h!r}, expected a height 0.1 m or more "
