@@ -22,6 +22,8 @@ Tolerances (physical units):
   kernel the former seed 6 starts closer (1.5 mm short instead of 2.9 mm) and no longer shows the difference.
 - a 0.25 s emission period without odometry, 10 % echoes: trajectory RMSE < ``LONG_PERIOD_RMSE_M`` = 3 cm
   (measured 1.87 cm; 6.04 cm when the rounds after the window were propagated in blocks of 20 rounds = 5 s);
+- a 100 s recording without odometry: every initial round within ``INIT_TRACK_M`` = 0.6 m of the truth
+  (measured 0.47 m; 100 m with blocks of 2 s);
 - a Huber detour that ends at a worse optimum is not kept: the result equals the solve without the detour exactly.
 """
 
@@ -51,6 +53,7 @@ LATENCY_TOL_S = 15e-6
 DRIFT_TOL_PPM = 0.5
 ROBUST_TOL_M = 0.02
 LONG_PERIOD_RMSE_M = 0.03
+INIT_TRACK_M = 0.6
 CONVERGED_TOL_M = 1.5e-3
 
 NOISE_FREE = dict(arrival_sigma_s=0.0, odo_scale_error=0.0, odo_heading_rw_rad_per_sqrt_m=0.0,
@@ -167,6 +170,24 @@ def test_long_period_without_odometry():
                                          outlier_rate=0.1))
     est = solve_batch(ds, {})
     assert compute_metrics(ds, est)["trajectory"]["rmse_m"] < LONG_PERIOD_RMSE_M
+
+
+def test_long_recording_without_odometry_initial_track():
+    """Without odometry the propagated blocks span at most ``[init] cv_block_s`` (0.5 s): with 2 s, round 799
+    of this 100 s recording took the other solution of its range differences (1.7 m off) and the
+    constant-velocity prediction carried the rest of the initial track away (100 m; the batch then ended 2 m
+    RMSE). Now every initial round lies within ``INIT_TRACK_M`` of the truth (measured 0.47 m)."""
+    from fgslam.backend.init import InitConfig, initialize_window, propagate
+    from fgslam.backend.solve import make_problem
+
+    ds, _ = make_dataset(SyntheticConfig(seed=2, duration_s=100.0, odometry=False, known_speakers=3,
+                                         latency_ms=0.3, outlier_rate=0.1, arrival_sigma_s=20e-6))
+    problem = make_problem(ds, GraphConfig(estimate_latency=True))
+    st, n = initialize_window(problem, InitConfig())
+    st = propagate(problem, st, n, InitConfig())
+    truth = np.array([np.interp(problem.rounds.t_s, ds.truth.trajectory.t_s, ds.truth.trajectory.position_m[:, a])
+                      for a in range(2)]).T
+    assert np.linalg.norm(st.position_m - truth, axis=1).max() < INIT_TRACK_M
 
 
 @pytest.mark.parametrize("solver", [solve_batch, solve_isam2])

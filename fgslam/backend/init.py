@@ -50,11 +50,15 @@ class InitConfig:
     #: ... spanning at most this long: without odometry the prediction is constant velocity, and over longer
     #: spans it left a block metres off and the rest of the track with it (a 0.25 s period, 20 rounds)
     block_s: float = 2.0
+    #: ... and without odometry at most this long: over 2 s a round of a 100 s recording (3 known speakers)
+    #: took the other solution of its range differences, 1.7 m off, the constant-velocity prediction from it
+    #: took the next blocks, and the track ran 100 m off; with 0.5 s every round stayed within 0.5 m
+    cv_block_s: float = 0.5
 
     def __post_init__(self) -> None:
         if self.window_rounds < 10:
             raise ConfigError(f"[init] window_rounds = {self.window_rounds}, expected at least 10")
-        for name in ("grid_step_m", "search_margin_m", "min_path_m", "block_s"):
+        for name in ("grid_step_m", "search_margin_m", "min_path_m", "block_s", "cv_block_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"[init] {name} = {getattr(self, name)!r}, expected a positive number")
         for name, low in (("max_search_rounds", 10), ("block_rounds", 1)):
@@ -615,8 +619,10 @@ def propagate(problem: Problem, st: State, n0: int, icfg: InitConfig, n1: int | 
 
 
 def block_size(problem: Problem, icfg: InitConfig) -> int:
-    """Rounds per propagated block: ``block_rounds``, at most ``block_s`` of emission periods (at least 1)."""
-    return max(1, int(min(icfg.block_rounds, icfg.block_s / problem.ds.emission.period_s + 1e-9)))
+    """Rounds per propagated block: ``block_rounds``, at most ``block_s`` (without odometry ``cv_block_s``) of
+    emission periods (at least 1)."""
+    span_s = icfg.block_s if problem.has_odometry else min(icfg.block_s, icfg.cv_block_s)
+    return max(1, int(min(icfg.block_rounds, span_s / problem.ds.emission.period_s + 1e-9)))
 
 
 def propagate_back(problem: Problem, st: State, n0: int, icfg: InitConfig) -> State:
