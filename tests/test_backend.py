@@ -494,3 +494,17 @@ def test_lm_iterates_to_the_optimum_not_to_a_small_relative_decrease(seed, kw):
 
     assert distance(CONVERGED_M) < CONVERGED_TOL_M
     assert distance(None) > CONVERGED_TOL_M
+
+
+def test_latencies_with_unknown_clock_and_no_odometry_warn(caplog):
+    """That combination leaves the latencies to the motion prior alone (docs/backend.md, "Emitter clock")."""
+    from fgslam.backend.solve import make_problem
+
+    ds, _ = make_dataset(SyntheticConfig(seed=1, duration_s=5.0, odometry=False, known_speakers=3, clock="unknown"))
+    with caplog.at_level(logging.WARNING, logger="fgslam.backend.graph"):
+        make_problem(ds, GraphConfig(estimate_latency=True))
+    assert "latencies estimated with an unknown clock and no odometry are nearly undetermined" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="fgslam.backend.graph"):
+        make_problem(ds, GraphConfig(estimate_latency=False))
+    assert "nearly undetermined" not in caplog.text

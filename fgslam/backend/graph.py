@@ -687,6 +687,13 @@ class Problem:
             raise SolverError(f"dataset '{self.ds.name}': fewer than 2 speakers with usable arrivals (a speaker "
                               f"needs [graph] min_speaker_arrivals = {self.cfg.min_speaker_arrivals} arrivals, or "
                               "a known position)")
+        if self.latency_free.any() and self.clock == "unknown" and not self.has_odometry:
+            # each round's free offset and position absorb the known speakers' latencies; only the motion prior
+            # and the unknown speakers are left to tell them (synthetic, 3 known speakers of 4, 30 s, seeds 1-3:
+            # 4.6-8.8 m RMSE, against 7-11 cm with the latencies left at 0; docs/backend.md, "Emitter clock")
+            log.warning("dataset '%s': latencies estimated with an unknown clock and no odometry are nearly "
+                        "undetermined and can carry the solution metres off; set [graph] estimate_latency = false, "
+                        "or give odometry or a stable clock", self.ds.name)
 
 
 def _robust(kind: str, k: float, base):
