@@ -9,7 +9,7 @@ from typing import NamedTuple
 from fgslam.errors import FgslamError
 from fgslam.runner import BACKENDS, load_run_config, run_dataset
 from fgslam.tools.dataset import load_dataset
-from fgslam.tools.layout import new_run_dir, point_latest
+from fgslam.tools.layout import new_run_dir, point_latest, unique_name
 from fgslam.tools.report import load_run, write_report
 
 log = logging.getLogger(__name__)
@@ -42,10 +42,7 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
     failed: list[str] = []
     folders: set[str] = set()
     for ds_dir, ds in zip(datasets, loaded):
-        folder, n = ds.name, 1
-        while folder in folders:  # two datasets of one name must not share (and overwrite) a folder
-            n += 1
-            folder = f"{ds.name}_{n}"
+        folder = unique_name(ds.name, folders)  # two datasets of one name must not share (and overwrite) a folder
         folders.add(folder)
         for backend in backends:
             run_dir = out_dir / folder / backend

@@ -22,6 +22,25 @@ import tomli_w
 from fgslam.errors import ConfigError
 
 
+def check_ranges(section: str, obj: Any, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = (),
+                 at_least: tuple[tuple[str, int], ...] = ()) -> None:
+    """Refuse (``ConfigError``, naming ``[section] key = value``) fields of ``obj`` out of their range.
+
+    ``positive``: > 0; ``non_negative``: >= 0 (NaN fails both); ``at_least``: (name, lowest) pairs.
+    A field left at None (unset) is not checked.
+    """
+    for names, ok, expected in ((positive, lambda v: v > 0, "a positive number"),
+                                (non_negative, lambda v: v >= 0, "a number >= 0")):
+        for name in names:
+            value = getattr(obj, name)
+            if value is not None and not ok(value):
+                raise ConfigError(f"[{section}] {name} = {value!r}, expected {expected}")
+    for name, low in at_least:
+        value = getattr(obj, name)
+        if value < low:
+            raise ConfigError(f"[{section}] {name} = {value!r}, expected at least {low}")
+
+
 def section_from_dict(cls: type, doc: dict, where: str) -> Any:
     """Build the dataclass ``cls`` from ``doc``; ``where`` names the section in errors."""
     if not isinstance(doc, dict):

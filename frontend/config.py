@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fgslam.config import check_ranges
 from fgslam.errors import ConfigError
 
 
@@ -102,18 +103,13 @@ class FrontendConfig:
 
     def __post_init__(self) -> None:
         # times and speeds that must be positive, counts that must be at least 1 (or 0 where 0 means off)
-        for name in ("floor_window_s", "track_halfwidth_s", "late_gate_s", "first_path_window_s", "search_half_width_s",
-                     "max_spread_s", "max_speed_mps", "clip_level"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected a positive number")
-        for name in ("late_gate_growth_s", "search_growth_s", "crosstalk_weight"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected a number >= 0")
-        for name, low in (("multipath_max_paths", 1), ("acquisition_periods", 1), ("lost_after_rounds", 1),
-                          ("jump_confirm_rounds", 0), ("crosstalk_iterations", 0), ("clean_paths", 0),
-                          ("nfft", 256), ("block_size", 64)):
-            if getattr(self, name) < low:
-                raise ConfigError(f"[frontend] {name} = {getattr(self, name)!r}, expected at least {low}")
+        check_ranges("frontend", self,
+                     positive=("floor_window_s", "track_halfwidth_s", "late_gate_s", "first_path_window_s",
+                               "search_half_width_s", "max_spread_s", "max_speed_mps", "clip_level"),
+                     non_negative=("late_gate_growth_s", "search_growth_s", "crosstalk_weight"),
+                     at_least=(("multipath_max_paths", 1), ("acquisition_periods", 1), ("lost_after_rounds", 1),
+                               ("jump_confirm_rounds", 0), ("crosstalk_iterations", 0), ("clean_paths", 0),
+                               ("nfft", 256), ("block_size", 64)))
         if not 0 < self.alpha <= 1:
             raise ConfigError(f"[frontend] alpha = {self.alpha!r}, expected a number in (0, 1]")
         for name in ("beta", "max_clipped_fraction"):

@@ -34,6 +34,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, C, D, L, S, X
 
 from fgslam.backend.measurements import Rounds, rotate
+from fgslam.config import check_ranges
 from fgslam.errors import ConfigError, SolverError
 from fgslam.tools.dataset import Dataset
 
@@ -130,15 +131,12 @@ class GraphConfig:
     pose_covariance: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("range_sigma_m", "robust_k", "clock_sigma_m", "latency_prior_m", "odometry_floor_m",
-                     "odometry_floor_rad", "motion_sigma_mps", "motion_accel_psd_m2ps3", "max_speaker_sigma_m",
-                     "max_range_sigma_m"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"[graph] {name} = {getattr(self, name)!r}, expected a positive number")
-        for name in ("odometry_sigma_per_m", "odometry_sigma_yaw_per_m"):
-            v = getattr(self, name)
-            if v is not None and v < 0:
-                raise ConfigError(f"[graph] {name} = {v!r}, expected a number >= 0")
+        check_ranges("graph", self,
+                     positive=("range_sigma_m", "robust_k", "clock_sigma_m", "latency_prior_m", "odometry_floor_m",
+                               "odometry_floor_rad", "motion_sigma_mps", "motion_accel_psd_m2ps3",
+                               "max_speaker_sigma_m", "max_range_sigma_m"),
+                     non_negative=("odometry_sigma_per_m", "odometry_sigma_yaw_per_m"),
+                     at_least=(("max_iterations", 1), ("min_speaker_arrivals", 1)))
         if not self.late_robust_k >= 0:
             raise ConfigError(f"[graph] late_robust_k = {self.late_robust_k!r}, expected 0 (off) or a positive "
                               "number")
@@ -148,9 +146,6 @@ class GraphConfig:
         if self.motion_model not in ("constant_velocity", "random_walk"):
             raise ConfigError(f"[graph] motion_model = {self.motion_model!r}, expected 'constant_velocity' or "
                               "'random_walk'")
-        for name in ("max_iterations", "min_speaker_arrivals"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"[graph] {name} = {getattr(self, name)!r}, expected at least 1")
 
 
 @dataclass

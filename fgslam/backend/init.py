@@ -30,6 +30,7 @@ import numpy as np
 from fgslam.backend.graph import Problem, State
 from fgslam.backend.measurements import rotate, rotation
 from fgslam.backend.optimize import levenberg_marquardt
+from fgslam.config import check_ranges
 from fgslam.errors import ConfigError, SolverError
 from frontend.kernels import jit
 
@@ -58,12 +59,8 @@ class InitConfig:
     def __post_init__(self) -> None:
         if self.window_rounds < 10:
             raise ConfigError(f"[init] window_rounds = {self.window_rounds}, expected at least 10")
-        for name in ("grid_step_m", "search_margin_m", "min_path_m", "block_s", "cv_block_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"[init] {name} = {getattr(self, name)!r}, expected a positive number")
-        for name, low in (("max_search_rounds", 10), ("block_rounds", 1)):
-            if getattr(self, name) < low:
-                raise ConfigError(f"[init] {name} = {getattr(self, name)!r}, expected at least {low}")
+        check_ranges("init", self, positive=("grid_step_m", "search_margin_m", "min_path_m", "block_s", "cv_block_s"),
+                     at_least=(("max_search_rounds", 10), ("block_rounds", 1)))
 
 
 # ---------------------------------------------------------------------------- pure maths

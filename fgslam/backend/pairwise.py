@@ -30,6 +30,7 @@ from fgslam.backend.tdoa_factor import (IntervalMeasurements, box_factor, height
                                        interval_factor)
 from fgslam.backend.tdoa_init import (initial_speakers, initial_track, range_diff_residuals, refine_position,
                                      search_start)
+from fgslam.config import check_ranges
 from fgslam.errors import ConfigError, SolverError
 from fgslam.estimate import Estimate
 from fgslam.tools.csvtable import FLOAT, read_table
@@ -82,15 +83,13 @@ class PairwiseConfig:
     height_offset_sigma_m: float = 10.0    # its sigma (large: c estimated from the range differences), m
 
     def __post_init__(self) -> None:
-        for name in ("knot_rate_hz", "output_rate_hz", "accel_psd_m2ps3", "sigma_m", "loss_scale", "bias_sigma_m",
-                     "inlier_window_s", "adapt_window_s", "sigma_max_m", "start_window_s", "start_search_s",
-                     "start_grid_m", "init_window_s", "velocity_prior_sigma_mps", "relative_error_tol",
-                     "isam2_relinearize_threshold", "height_sigma_m", "height_offset_sigma_m"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"[pairwise] {name} = {getattr(self, name)!r}, expected a positive number")
-        for name in ("max_median_residual_m", "adapt_sigma_rounds", "isam2_bootstrap_s"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"[pairwise] {name} = {getattr(self, name)!r}, expected a number >= 0")
+        check_ranges("pairwise", self,
+                     positive=("knot_rate_hz", "output_rate_hz", "accel_psd_m2ps3", "sigma_m", "loss_scale",
+                               "bias_sigma_m", "inlier_window_s", "adapt_window_s", "sigma_max_m", "start_window_s",
+                               "start_search_s", "start_grid_m", "init_window_s", "velocity_prior_sigma_mps",
+                               "relative_error_tol", "isam2_relinearize_threshold", "height_sigma_m",
+                               "height_offset_sigma_m"),
+                     non_negative=("max_median_residual_m", "adapt_sigma_rounds", "isam2_bootstrap_s"))
         if not 0 < self.start_inlier_fraction <= 1:
             raise ConfigError(f"[pairwise] start_inlier_fraction = {self.start_inlier_fraction!r}, "
                               "expected a fraction in (0, 1]")

@@ -46,6 +46,7 @@ from fgslam.backend.init import InitConfig
 from fgslam.backend.isam2 import Isam2Config, Isam2Tracker, bootstrap_window, check_lag, check_relinearize_skip
 from fgslam.backend.measurements import Columns, Rounds, build_rounds
 from fgslam.backend.solve import batch_refine, estimate_from_state, marginals, round_ordering
+from fgslam.config import check_ranges
 from fgslam.errors import ConfigError, SolverError
 from fgslam.estimate import Estimate
 from fgslam.online.source import OdometryStream
@@ -92,9 +93,7 @@ class OnlineConfig:
         if not self.lag_s >= 0:  # (NaN too)
             raise ConfigError(f"[online] lag_s = {self.lag_s!r}, expected 0 (full iSAM2) or a lag in seconds")
         check_relinearize_skip(self.relinearize_skip, "[online]")
-        for name in ("status_interval_s", "sigma_interval_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"[online] {name} = {getattr(self, name)!r}, expected a positive number")
+        check_ranges("online", self, positive=("status_interval_s", "sigma_interval_s"))
 
 
 class PoseUpdate(NamedTuple):

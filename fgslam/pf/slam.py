@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fgslam.core.metrics import interpolate_track, rigid_align
+from fgslam.config import check_ranges
 from fgslam.errors import ConfigError, DatasetError, SolverError
 from fgslam.estimate import Estimate
 from fgslam.pf import particles as pf
@@ -75,15 +76,11 @@ class PfConfig:
     clock_window_rounds: int = 51        # mapping: running-median window of the offset about its trend
 
     def __post_init__(self) -> None:
-        for name in ("cell_m", "voxel_m", "range_sigma_m", "z_max", "init_sigma_m", "jitter"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"[pf] {name} = {getattr(self, name)!r}, expected a positive number")
-        for name in ("margin_m", "margin_z_m", "heading_sigma_rad", "motion_floor_m", "heading_walk_rad",
-                     "random_walk_mps", "map_min_ratio", "clock_walk_m", "clock_drift_walk_mps",
-                     "clock_drift_sigma_mps", "clock_jitter_m", "odometry_sigma_per_m", "odometry_sigma_yaw_per_m"):
-            value = getattr(self, name)
-            if value is not None and not value >= 0:
-                raise ConfigError(f"[pf] {name} = {value!r}, expected a number >= 0")
+        check_ranges("pf", self, positive=("cell_m", "voxel_m", "range_sigma_m", "z_max", "init_sigma_m", "jitter"),
+                     non_negative=("margin_m", "margin_z_m", "heading_sigma_rad", "motion_floor_m", "heading_walk_rad",
+                                   "random_walk_mps", "map_min_ratio", "clock_walk_m", "clock_drift_walk_mps",
+                                   "clock_drift_sigma_mps", "clock_jitter_m", "odometry_sigma_per_m",
+                                   "odometry_sigma_yaw_per_m"))
         for name, low in (("seed", 0), ("map_max_points", 1), ("clock_window_rounds", 1)):
             if getattr(self, name) < low:
                 raise ConfigError(f"[pf] {name} = {getattr(self, name)!r}, expected an integer >= {low}")

@@ -27,7 +27,7 @@ from fgslam.errors import FgslamError
 from fgslam.sim.acoustics import Renderer, band_noise, image_sources, room_noise
 from fgslam.sim.motion import odometry, smooth_loop, walk
 from fgslam.sim.scenario import Scenario
-from fgslam.tools.atomic import atomic_dir
+from fgslam.tools.atomic import atomic_dir, check_new_dir
 from fgslam.tools.dataset import (Arrivals, Audio, Dataset, Emission, GroundTruth, OdometryNoise, Speaker,
                                   StartPrior, Track, save_dataset)
 from frontend.chirps import design_bank
@@ -97,8 +97,7 @@ def simulate(sc: Scenario, out: str | Path, progress: bool = True) -> Path:
         If ``out`` exists and is not empty.
     """
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise FgslamError(f"{out}: exists and is not an empty folder, expected a new output folder")
+    check_new_dir(out)
     rng = np.random.default_rng(sc.seed)
     c = sc.speed_of_sound_mps
     dim = sc.dimension

@@ -38,6 +38,18 @@ def write_text(path: str | os.PathLike, text: str) -> None:
         tmp.write_text(text, encoding="utf-8")
 
 
+def check_new_dir(path: str | os.PathLike, what: str = "a new output folder") -> None:
+    """Refuse (``FgslamError``) a ``path`` that :func:`atomic_dir` cannot write: one that exists and is not an
+    empty folder, or the current folder (a folder cannot be renamed onto the one a process works in)."""
+    from fgslam.errors import FgslamError
+
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise FgslamError(f"{path}: exists and is not an empty folder, expected {what}")
+    if path.exists() and path.resolve() == Path.cwd().resolve():
+        raise FgslamError(f"{path}: is the current folder, expected {what}")
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary folder next to ``path``; rename it onto ``path`` on success.

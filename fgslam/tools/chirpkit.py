@@ -18,8 +18,8 @@ import numpy as np
 import soundfile as sf
 import tomli_w
 
-from fgslam.errors import ConfigError, FgslamError
-from fgslam.tools.atomic import atomic_dir
+from fgslam.errors import ConfigError
+from fgslam.tools.atomic import atomic_dir, check_new_dir
 from fgslam.tools.dataset import Audio, Chirp, Dataset, Emission, Speaker, dataset_toml
 from frontend.chirps import DEFAULT_BAND_HZ, DESIGNS, cross_talk_db, design_bank, emission_track
 
@@ -98,16 +98,16 @@ def write_kit(out: str | Path, n_speakers: int, band_hz: tuple[float, float] = D
 
     ids = ids or [f"S{j + 1}" for j in range(n_speakers)]
     lo, hi = band_hz
-    sweep_hz = (hi - lo) / max(n_speakers, 1) * (2 if design == "pairs" else 1)
+    rough_sweep_hz = (hi - lo) / max(n_speakers, 1) * (2 if design == "pairs" else 1)  # (before the guards)
     checks = [(n_speakers >= 1, "speakers", n_speakers, "at least 1"),
               (fs_hz >= 8000, "fs_hz", fs_hz, "a sample rate >= 8000 Hz"),
               (0 < lo < hi < fs_hz / 2, "band_hz", list(band_hz), f"0 < low < high < {fs_hz / 2:g} Hz (Nyquist)"),
               (0 < chirp_s < period_s, "chirp_s", chirp_s, f"0 < chirp_s < period_s = {period_s:g}"),
               (chirp_s * fs_hz >= MIN_CHIRP_SAMPLES, "chirp_s", chirp_s,
                f"at least {MIN_CHIRP_SAMPLES} samples at {fs_hz} Hz"),
-              (sweep_hz * chirp_s >= MIN_TIME_BANDWIDTH, "speakers", n_speakers,
+              (rough_sweep_hz * chirp_s >= MIN_TIME_BANDWIDTH, "speakers", n_speakers,
                f"few enough that each chirp sweeps {MIN_TIME_BANDWIDTH:g} / chirp_s = "
-               f"{MIN_TIME_BANDWIDTH / chirp_s:.0f} Hz or more (it would sweep {sweep_hz:.0f} Hz)"),
+               f"{MIN_TIME_BANDWIDTH / chirp_s:.0f} Hz or more (it would sweep {rough_sweep_hz:.0f} Hz)"),
               (0 <= taper <= 1, "taper", taper, "0..1"), (design in DESIGNS, "design", design, " or ".join(DESIGNS)),
               (0 < level <= 1, "level", level, "0 < level <= 1"), (dimension in (2, 3), "dimension", dimension, "2 or 3"),
               (period_s <= loop_s <= MAX_LOOP_S, "loop_s", loop_s, f"period_s = {period_s:g} .. {MAX_LOOP_S:g} s"),
@@ -120,10 +120,7 @@ def write_kit(out: str | Path, n_speakers: int, band_hz: tuple[float, float] = D
         if not ok:
             raise ConfigError(f"chirps: {key} = {value!r}, expected {expected}")
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise FgslamError(f"{out}: exists and is not an empty folder, expected a new folder for the kit")
-    if out.exists() and out.resolve() == Path.cwd().resolve():
-        raise FgslamError(f"{out}: is the current folder, expected a new folder for the kit")
+    check_new_dir(out, "a new folder for the kit")
 
     # 1. the bank, and how much each chirp leaks into the others' matched filters
     chirps = design_bank(n_speakers, (lo, hi), chirp_s, taper, design=design)

@@ -39,3 +39,13 @@ def point_latest(run_dir: str | Path) -> Path:
     tmp.symlink_to(run_dir.name, target_is_directory=True)
     os.replace(tmp, link)
     return link
+
+
+def unique_name(name: str, taken) -> str:
+    """``name``, or ``name_2``, ``name_3``, ... the first not in ``taken``: two datasets of one name get a results
+    folder (and a report section) each."""
+    out, n = name, 1
+    while out in taken:
+        n += 1
+        out = f"{name}_{n}"
+    return out

@@ -27,6 +27,7 @@ from fgslam.core.residuals import round_residuals_m  # noqa: E402
 from fgslam.tools.atomic import write_text  # noqa: E402
 from fgslam.tools.csvtable import FLOAT, STR, read_table  # noqa: E402
 from fgslam.tools.dataset import ARRIVALS, AXES, Dataset, load_dataset  # noqa: E402
+from fgslam.tools.layout import unique_name  # noqa: E402
 from fgslam.tools.results import METRICS, SPEAKERS, TRAJECTORY, read_tum  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -272,11 +273,7 @@ def write_report(records: list[RunRecord], out_dir: str | Path) -> tuple[Path, P
         groups.setdefault(id(rec.dataset), []).append(rec)
     by_ds: dict[str, list[RunRecord]] = {}
     for recs in groups.values():
-        name, n = recs[0].dataset.name, 1
-        while name in by_ds:  # (named as compare names their folders)
-            n += 1
-            name = f"{recs[0].dataset.name}_{n}"
-        by_ds[name] = recs
+        by_ds[unique_name(recs[0].dataset.name, by_ds)] = recs  # (as compare names their folders)
     header = ["backend"] + [title for _, title, _ in COLUMNS]
     md = ["# fgslam comparison", ""]
     body = []
