@@ -122,3 +122,33 @@ def test_3d_speaker_heights():
                          np.random.default_rng(1))
     assert np.all(np.abs(mid[:, 2] - np.tile([1.0, 2.0], 3)) <= 0.1)
     assert np.array_equal(mid[:, :2], default[:, :2])  # the same places on the walls
+
+
+def test_directional_speaker_weights_each_path_by_its_departure():
+    """A cardioid (a = 0.5) 0.3 m from the wall behind it, facing +y: the wall's image leaves backwards (gain 0),
+    the facing wall's forwards (1); in a dry room the direct path is half as loud at 90 degrees as on axis."""
+    from fgslam.sim.acoustics import Renderer, image_sources
+    from frontend.chirps import design_bank
+
+    room, s = [6.0, 4.5, 3.0], np.array([3.0, 0.3, 1.2])
+    chirp = design_bank(1)[0]
+    im = image_sources(room, s[None, :], 0.3, 48000, 2)[0]
+    r = Renderer(chirp, im, 48000, 343.0, axis=np.array([0.0, 1.0, 0.0]), directivity=0.5)
+    mic = np.array([3.0, 3.0, 1.2])
+    gain = r.pattern(im, mic, np.linalg.norm(mic - im.position_m, axis=1))
+    first = im.order == 1
+    behind = first & np.isclose(im.position_m[:, 1], -0.3, atol=1e-4)
+    facing = first & np.isclose(im.position_m[:, 1], 8.7, atol=1e-4)
+    assert behind.sum() == facing.sum() == 1
+    assert abs(gain[behind][0]) < 1e-6 and abs(gain[facing][0] - 1.0) < 1e-6
+    assert abs(gain[im.order == 0][0] - 1.0) < 1e-9
+    # rendered in a dry room: on-axis at 2 m against 90 degrees at 2 m, 1 / (4 pi r) alike
+    dry = Renderer(chirp, image_sources(room, s[None, :], 0.0, 48000, 0)[0], 48000, 343.0,
+                   axis=np.array([0.0, 1.0, 0.0]), directivity=0.5)
+    peaks = []
+    for mic in (s + [0.0, 2.0, 0.0], s + [2.0, 0.0, 0.0]):
+        out = np.zeros(4800)
+        dry.add(out, 0.0, mic)
+        peaks.append(np.abs(out).max())
+    assert abs(peaks[1] / peaks[0] - 0.5) < 0.01
+    assert abs(dry.direct_gain(s + [2.0, 0.0, 0.0], s) - 0.5 / (4 * np.pi * 2.0)) < 1e-12

@@ -86,6 +86,7 @@ class Case:
     period_s: float | None = None
     band_hz: tuple[float, float] | None = None  # chirp band (None: the simulator's 16.5-23.5 kHz)
     speaker_heights_m: tuple[float, ...] = ()  # 3D speaker heights (empty: the simulator's, 0.4 m from floor/ceiling)
+    directivity: float = 0.0  # the speakers' first-order pattern (0: omni, the simulator's; 0.5: cardioid)
 
 
 CASES = [
@@ -110,14 +111,16 @@ def dataset(case: Case, duration_s: float):
     from fgslam.sim import simulate
     from frontend.pipeline import detect
 
-    path = CACHE / f"be_{case.name}_d{duration_s:g}_s{case.seed}{'' if case.period_s == Scenario.period_s else f'_p{case.period_s:g}'}"
+    path = CACHE / (f"be_{case.name}_d{duration_s:g}_s{case.seed}"
+                    + ("" if case.period_s == Scenario.period_s else f"_p{case.period_s:g}")
+                    + (f"_a{case.directivity:g}" if case.directivity else ""))
     if not (path / "dataset.toml").is_file():
         room = [8.0, 6.0, 3.0] if case.dimension == 3 else [6.0, 4.5, 3.0]
         extra = {"band_hz": list(case.band_hz)} if case.band_hz else {}
         sc = Scenario(seed=case.seed, dimension=case.dimension, rt60_s=case.rt60_s, snr_db=case.snr_db,
                       speakers=case.speakers, room_m=room, duration_s=duration_s, latency_ms=case.latency_ms,
                       odometry=case.odometry, known_speakers=case.known_speakers, period_s=case.period_s,
-                      speaker_heights_m=list(case.speaker_heights_m), **extra)
+                      speaker_heights_m=list(case.speaker_heights_m), speaker_directivity=case.directivity, **extra)
         simulate(sc, path, progress=False)
     ds = load_dataset(path)
     arrivals = path / "frontend_arrivals" / ARRIVALS
@@ -254,6 +257,9 @@ def main() -> None:
     ap.add_argument("--period-s", type=float, default=Scenario.period_s,
                     help="emission period of the simulated recordings (default %(default)g s; docs/frontend.md, "
                          "'Echoes of earlier rounds')")
+    ap.add_argument("--speaker-directivity", type=float, default=0.0, metavar="A",
+                    help="simulated speakers' first-order pattern (1 - A) + A cos(angle) in every case: 0 omni "
+                         "(default), 0.5 cardioid (docs/frontend.md, 'Echoes of the wall behind a speaker')")
     ap.add_argument("--truth-arrivals", action="store_true",
                     help="diagnostic: feed the backend groundtruth/arrivals.csv instead of the frontend's output "
                          "(not an end-to-end result)")
@@ -264,12 +270,14 @@ def main() -> None:
     if unknown:
         ap.error(f"--cases: unknown case(s) {', '.join(unknown)}; expected names from: "
                  f"{', '.join(c.name for c in CASES)}")
-    cases = [c if c.period_s else replace(c, period_s=args.period_s) for c in CASES
+    cases = [replace(c if c.period_s else replace(c, period_s=args.period_s), directivity=args.speaker_directivity)
+             for c in CASES
              if (not args.quick or c.name in QUICK) and not args.no_cases and (not args.cases or c.name in args.cases)]
     source = "ground-truth arrivals (diagnostic)" if args.truth_arrivals else "end to end from audio"
     if cases:
         mode = "full iSAM2" if args.isam2_lag_s <= 0 else f"iSAM2 lag {args.isam2_lag_s:g} s"
-        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings, emission period {args.period_s:g} s; "
+        print(f"backend benchmark, {source} ({args.duration_s:g} s recordings, emission period {args.period_s:g} s"
+              + (f", speaker directivity {args.speaker_directivity:g}" if args.speaker_directivity else "") + "; "
               "a case with its own period: as many rounds; "
               f"{mode}); {TARGETS}\n"
               "re-solves = batch re-solves inside iSAM2 at finish (fixed lag, stale linearisation or a noise refit "

@@ -43,13 +43,13 @@ TARGETS = "targets (RT60 <= 0.5 s, SNR >= 5 dB): detection >= 99 %, median <= 5 
 
 
 def dataset(rt60_s: float, snr_db: float, n_speakers: int, duration_s: float, seed: int,
-            period_s: float = PERIOD_S) -> Path:
+            period_s: float = PERIOD_S, directivity: float = 0.0) -> Path:
     """The cached simulated dataset for one grid cell (simulated on first use)."""
     name = f"fe_rt{rt60_s:g}_snr{snr_db:g}_n{n_speakers}_d{duration_s:g}_s{seed}"
-    path = CACHE / (name if period_s == PERIOD_S else f"{name}_p{period_s:g}")
+    path = CACHE / (name + ("" if period_s == PERIOD_S else f"_p{period_s:g}") + (f"_a{directivity:g}" if directivity else ""))
     if not (path / "dataset.toml").is_file():
         sc = Scenario(seed=seed, rt60_s=rt60_s, snr_db=snr_db, speakers=n_speakers, room_m=ROOMS[n_speakers],
-                      duration_s=duration_s, latency_ms=1.0, period_s=period_s)
+                      duration_s=duration_s, latency_ms=1.0, period_s=period_s, speaker_directivity=directivity)
         simulate(sc, path, progress=False)
     return path
 
@@ -93,17 +93,22 @@ def main() -> None:
                     help="emission period of the simulated recordings (default %(default)g s); with a period "
                          "short against RT60 the previous rounds' echoes of the same chirps limit the timing "
                          "(docs/frontend.md, 'Echoes of earlier rounds')")
+    ap.add_argument("--speaker-directivity", type=float, default=0.0, metavar="A",
+                    help="simulated speakers' first-order pattern (1 - A) + A cos(angle): 0 omni (default), 0.5 "
+                         "cardioid (docs/frontend.md, 'Echoes of the wall behind a speaker')")
     args = ap.parse_args()
     rt60s, snrs = ((0.3, 0.5), (5.0,)) if args.quick else ((0.15, 0.3, 0.5), (20.0, 10.0, 5.0, 0.0))
     duration_s = args.duration_s or (20.0 if args.quick else 30.0)
     cfg = FrontendConfig()
-    print(f"{duration_s:g} s recordings, emission period {args.period_s:g} s, seed {args.seed}")
+    print(f"{duration_s:g} s recordings, emission period {args.period_s:g} s, seed {args.seed}"
+          + (f", speaker directivity {args.speaker_directivity:g}" if args.speaker_directivity else ""))
     print(f"{'spk':>3} {'RT60':>5} {'SNR':>4} {'det %':>7} {'med mm':>7} {'p95 mm':>7} {'>10cm %':>7} "
           f"{'batch x':>8} {'stream x':>8} {'|s-b| us':>8} {'read x':>7}")
     for n in (4, 6):
         for rt in rt60s:
             for snr in snrs:
-                ds = load_dataset(dataset(rt, snr, n, duration_s, args.seed, args.period_s))
+                ds = load_dataset(dataset(rt, snr, n, duration_s, args.seed, args.period_s,
+                                          args.speaker_directivity))
                 t0 = time.process_time()
                 arr = detect(ds, cfg, progress=False)
                 batch_x = ds.audio.duration_s / (time.process_time() - t0)

@@ -50,6 +50,9 @@ class Scenario:
                                                    "alternate between, each jittered by +-0.1 m (default: 0.4 m "
                                                    "above the floor and below the ceiling; docs/frontend.md on "
                                                    "the floor's echo of a speaker near it)")
+    speaker_directivity: float = _opt(0.0, "first-order pattern of every speaker, gain (1 - a) + a cos(angle "
+                                           "from its axis): 0 omni, 0.5 cardioid, 1 figure-of-eight; each axis "
+                                           "points horizontally at the room's centre")
     height_m: float = _opt(1.2, "height of speakers and microphone in 2D, m")
     band_hz: list[float] = _list_opt([16500.0, 23500.0], "chirp band low, high in Hz (disjoint sub-bands, "
                                                          "alternating up/down sweeps)")
@@ -94,6 +97,7 @@ class Scenario:
             (self.speed_mps >= 0, "speed_mps", "a speed >= 0"),
             (0 <= self.drop_rate < 1, "drop_rate", "a probability in 0..1"),
             (self.latency_ms >= 0, "latency_ms", "a number >= 0"),
+            (0 <= self.speaker_directivity <= 1, "speaker_directivity", "a pattern coefficient in 0..1"),
             (self.subtype in ("PCM_16", "PCM_24"), "subtype", "PCM_16 or PCM_24"),
             (all(min(self.room_m[:2]) > 2 * m for m in (self.path_margin_m, self.speaker_margin_m)),
              "path_margin_m", "margins that leave room inside the room"),

@@ -132,7 +132,10 @@ def simulate(sc: Scenario, out: str | Path, progress: bool = True) -> Path:
 
     # 5. audio: every chirp through the room, then in-band noise and loud out-of-band noise
     images = image_sources(sc.room_m, speakers_m, sc.rt60_s, fs, sc.max_image_order)
-    renderers = [Renderer(ch, im, fs, c) for ch, im in zip(chirps, images)]
+    centre = np.asarray(sc.room_m) / 2
+    axes = [np.append(centre[:2] - s[:2], 0.0) if np.linalg.norm(centre[:2] - s[:2]) > 0 else np.array([1.0, 0, 0])
+            for s in speakers_m]  # each speaker faces the room's centre, horizontally
+    renderers = [Renderer(ch, im, fs, c, ax, sc.speaker_directivity) for ch, im, ax in zip(chirps, images, axes)]
     audio = np.zeros(n_samples)
     direct_power = []
     for r in tqdm(rounds, desc="simulate", unit="round", disable=not progress, leave=False):
