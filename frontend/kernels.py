@@ -638,11 +638,23 @@ def cancel_cross_talk(js, z, src, tau, amp, n_paths, has_x, xtab, kc, origin, de
     -------
     ndarray, (S, L) complex
     """
+    out = z.copy()
+    _cancel_into(out, js, src, tau, amp, n_paths, has_x, xtab, kc, origin, decim, nfft, half, step, lo, hi)
+    return out
+
+
+@jit
+def _cancel_into(z, js, src, tau, amp, n_paths, has_x, xtab, kc, origin, decim, nfft, half, step, lo, hi):
+    """:func:`cancel_cross_talk` in place (``z`` (S, L) changed on each row's lags ``[lo, hi)`` only)."""
     n_rows, width = z.shape
     n_tab = xtab.shape[2]
-    leak = np.zeros((n_rows, width), dtype=np.complex128)  # summed first, then subtracted
+    leak = np.empty(width, dtype=np.complex128)  # one row's leakage, summed first, then subtracted
     for r in range(n_rows):
         j = js[r]
+        m0, m1 = max(lo[r], 0), min(hi[r], width)  # (the lags a row's leakage is added on)
+        if m1 <= m0:
+            continue
+        leak[m0:m1] = 0j
         for g in range(src.shape[0]):
             i = src[g]
             if i == j or not has_x[i, j]:
@@ -656,15 +668,16 @@ def cancel_cross_talk(js, z, src, tau, amp, n_paths, has_x, xtab, kc, origin, de
                 w = np.floor(shift)
                 f = shift - w
                 k0 = np.int64(w)
-                xr, lr = xtab[j, i], leak[r]
+                xr = xtab[j, i]
                 # lags first - half + d inside [lo, hi) and [0, width)
                 for d in range(max(0, lo[r] - first + half, half - first),
                                min(2 * half + 1, hi[r] - first + half, width - first + half)):
                     k = k0 + d * step
                     if k <= -1 or k >= n_tab - 1:
                         continue
-                    lr[first + d - half] += a * (xr[k] + f * (xr[k + 1] - xr[k]))
-    return z - leak
+                    leak[first + d - half] += a * (xr[k] + f * (xr[k + 1] - xr[k]))
+        for m in range(m0, m1):
+            z[r, m] = z[r, m] - leak[m]
 
 
 @jit
@@ -789,8 +802,8 @@ def fit_first_paths(js, env, z, first, later, n_later, max_paths, negligible, si
             # the lags the fit below reads: its paths' main lobes, the delays moving by up to 3 lags an iteration
             pk = np.rint(tau[rows[a], :n_paths[rows[a]]])
             lo[a], hi[a] = np.int64(pk.min()) - lobe - 16, np.int64(pk.max()) + lobe + 17
-        cleaned = cancel_cross_talk(js[rows], zr, js, tau, amp, n_paths, has_x, xtab, kc, origin, decim,
-                                    nfft, half, step, lo, hi)
+        _cancel_into(zr, js[rows], js, tau, amp, n_paths, has_x, xtab, kc, origin, decim, nfft, half, step, lo, hi)
+        cleaned = zr
         for a in range(rows.shape[0]):
             r = rows[a]
             n = n_paths[r]
@@ -837,10 +850,11 @@ def crosstalk_refit(env, src, first, cross_talk, reach, negligible):
         lo, hi = max(0, c - reach), min(c + reach + 1, width)
         for b in range(n):
             i = src[b]
-            if i == j or hi <= lo:
+            if i == j or hi <= lo or cross_talk[i, j] == 0:  # (0 leakage: nothing to exceed)
                 continue
             if env[i, lo:hi].max() * cross_talk[i, j] > negligible * env[j, c]:
                 out[a] = True
+                break
     return out
 
 
@@ -951,7 +965,8 @@ def first_after_clean(env, res, bound, peaks, sidelobe, lookback, cfar, expect_l
     Parameters
     ----------
     env, res, bound : ndarray, (L,) float
-        Envelope power, residual envelope power (``peaks`` removed), cross-talk bound.
+        Envelope power, residual envelope power (``peaks`` removed; read only on the ``lookback`` lags
+        before ``peaks[0]``), cross-talk bound.
     peaks : ndarray, (P,) int64
         The removed paths' lags, strongest first.
     sidelobe : ndarray, (K,) float
@@ -1106,8 +1121,10 @@ def pick_first_paths(js, env, z, bound, lo_w, hi_w, median_in, level0, dyn, cfar
             tau = np.zeros(peaks.shape[0])
             amp = np.zeros(peaks.shape[0], dtype=np.complex128)
             _fit_path_set(z[j], j, peaks, tau[:0], 2, False, tab, half, step, lobe, table_v, table_t, tau, amp)
-            res = residual_power(env[j], z[j], tab[j], tau, amp, max(0, peaks.min() - lookback - 2),
-                                 min(width, peaks.max() + 2), half, step)
+            # (only where first_after_clean reads it: the lookback before the strongest, peaks[0]; the later
+            # peaks all follow it)
+            res = residual_power(env[j], z[j], tab[j], tau, amp, max(0, peaks[0] - lookback - 2),
+                                 min(width, peaks[0] + 2), half, step)
             c = first_after_clean(env[j], res, bound[j], peaks, sidelobe[j], lookback, cfar, e_lo, e_hi, e_cfar,
                                   strongest * rel, clean_margin, sidelobe_margin)
             if c >= 0:

@@ -54,6 +54,32 @@ _FINE = 100
 _NEAR = 3 * _FINE // 2  # the bias table needs the template within 1.5 samples of its peak
 
 
+def _pocketfft() -> tuple | None:
+    """scipy.fft's own real and complex transforms (pocketfft), to be called without scipy.fft's dispatch.
+
+    ``scipy.fft.rfft`` and ``ifft`` reach them through a backend dispatch and argument
+    checks: with the two transforms of a round's segment that was ~5 % of batch detection
+    (4 speakers). They are private API, so they are used only where they give the public
+    functions' results bit for bit on a test signal (else None: the public functions).
+    """
+    try:
+        from scipy.fft._pocketfft.pypocketfft import c2c, r2c
+        x = np.cos(np.arange(64) * 0.7) + 0.1 * np.arange(64)
+        z = np.stack([np.exp(0.3j * np.arange(32)), np.arange(32) + 2j])
+        same = np.array_equal(r2c(x, (0,), True, 0, None, 1), scipy.fft.rfft(x, 64, workers=1)) \
+            and np.array_equal(c2c(z.copy(), (1,), False, 2, None, 1), scipy.fft.ifft(z, axis=-1, workers=1))
+    except Exception:  # noqa: BLE001 (any failure of a private API: the public one)
+        return None
+    return (r2c, c2c) if same else None
+
+
+_POCKETFFT = _pocketfft()
+
+#: banks built lately, by their inputs, most recent last (:meth:`MatchedFilterBank.shared`)
+_SHARED: dict[tuple, MatchedFilterBank] = {}
+_SHARED_MAX = 4
+
+
 class MatchedFilterBank:
     """Overlap-save complex-baseband correlation of one signal with several chirps.
 
@@ -125,6 +151,23 @@ class MatchedFilterBank:
         # half width of the main lobe (to the first minimum of the widest template), decimated samples
         self.main_lobe_dec = max(self._first_rise(j) for j in range(n_spk))
 
+    @classmethod
+    def shared(cls, chirps: list[np.ndarray], fs_hz: float, nfft: int = FrontendConfig.nfft,
+               oversample: float = FrontendConfig.oversample, crosstalk_power: float = 1.0) -> MatchedFilterBank:
+        """The bank of these inputs, built once per process (the last few kept).
+
+        Its set-up (the template tables: ~6 ms for 4 speakers, ~9 ms for 6) is then paid once by a
+        process that detects in several recordings of one chirp bank (benchmarks, comparisons,
+        tests). A bank is not changed after it is built, so a shared one gives the same results.
+        """
+        key = (float(fs_hz), int(nfft), float(oversample), float(crosstalk_power),
+               tuple((c.dtype.str, c.tobytes()) for c in map(np.asarray, chirps)))
+        bank = _SHARED.pop(key, None) or cls(chirps, fs_hz, nfft, oversample, crosstalk_power)
+        _SHARED[key] = bank
+        while len(_SHARED) > _SHARED_MAX:
+            del _SHARED[next(iter(_SHARED))]
+        return bank
+
     @property
     def n_speakers(self) -> int:
         return self._h.shape[0]
@@ -141,8 +184,14 @@ class MatchedFilterBank:
         ndarray, (n_speakers, hop_dec) complex128
             ``z_j[m]`` at lags ``start + m * D``.
         """
-        spec = scipy.fft.rfft(segment, self.nfft, workers=1)
+        direct = _POCKETFFT is not None and segment.shape == (self.nfft,) and segment.dtype == np.float64
+        if direct:
+            spec = _POCKETFFT[0](segment, (0,), True, 0, None, 1)
+        else:
+            spec = scipy.fft.rfft(segment, self.nfft, workers=1)
         zd = kernels.band_to_baseband(spec, self._src, self._dst, self._h, self._kc, int(start), self.nfft, self.n_dec)
+        if direct:  # (the inverse in place, as scipy.fft.ifft with overwrite_x)
+            return _POCKETFFT[1](zd, (1,), False, 2, zd, 1)[:, :self.hop_dec]
         return scipy.fft.ifft(zd, axis=-1, overwrite_x=True, workers=1)[:, :self.hop_dec]
 
     def correlate(self, segment: np.ndarray) -> np.ndarray:

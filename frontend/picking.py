@@ -98,6 +98,11 @@ class FirstPathPicker:
         self._rel = 10 ** (-cfg.first_path_rel_db / 10)
         self._sl_margin = 10 ** (cfg.sidelobe_margin_db / 10)
         self._clean_margin = 10 ** (cfg.clean_margin_db / 10)
+        # the kernel's arguments that do not change from round to round (bound once: ~30 arguments a call)
+        self._fixed_a = (self.dyn, self._cfar[0], self._cfar[1])
+        self._fixed_b = (self.dt_s, self.track_hw, self._expect, self.n_pre, self.lookback, mf.sidelobe, self._rel,
+                         self._sl_margin, cfg.clean_paths, self._clean_margin, self.max_later, mf._ctab, mf._tab_half,
+                         mf._tab_step, mf.main_lobe_dec, mf._table_v, mf._table_t)
 
     def pick(self, js: list[int], env: np.ndarray, z: np.ndarray, bound: np.ndarray, lo: list[int], hi: list[int],
              median: list[float], level: float, pred_s: list[float], gate_s: list[float], origin: int) -> Picks:
@@ -105,11 +110,11 @@ class FirstPathPicker:
 
         Parameters
         ----------
-        js : list of int
+        js : list of int (or int64 array)
             Speakers (rows of ``env``, ``z``, ``bound``).
         env, z, bound : ndarray, (S, L)
             Envelope power, complex baseband correlation, cross-talk bound, every speaker.
-        lo, hi : list of int
+        lo, hi : list of int (or int64 arrays)
             Search windows (indices into ``env``), per speaker of ``js``.
         median : list of float
             Noise-floor median where the window has too few lags before it (else NaN).
@@ -128,10 +133,7 @@ class FirstPathPicker:
         Picks
             One row per speaker of ``js``.
         """
-        mf, cfg = self.mf, self.cfg
         return Picks(*kernels.pick_first_paths(
-            np.array(js, dtype=np.int64), env, z, bound, np.array(lo, dtype=np.int64), np.array(hi, dtype=np.int64),
-            np.array(median), float(level), self.dyn, self._cfar[0], self._cfar[1], np.array(pred_s),
-            np.array(gate_s), int(origin), self.dt_s, self.track_hw, self._expect, self.n_pre, self.lookback,
-            mf.sidelobe, self._rel, self._sl_margin, cfg.clean_paths, self._clean_margin, self.max_later, mf._ctab,
-            mf._tab_half, mf._tab_step, mf.main_lobe_dec, mf._table_v, mf._table_t))
+            np.asarray(js, dtype=np.int64), env, z, bound, np.asarray(lo, dtype=np.int64),
+            np.asarray(hi, dtype=np.int64), np.array(median, dtype=np.float64), float(level), *self._fixed_a,
+            np.array(pred_s, dtype=np.float64), np.array(gate_s, dtype=np.float64), int(origin), *self._fixed_b))

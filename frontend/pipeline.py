@@ -15,6 +15,7 @@ over large blocks, so batch and streaming results are identical.
 from __future__ import annotations
 
 import logging
+import operator
 
 import numpy as np
 from tqdm import tqdm
@@ -62,7 +63,7 @@ def detect(ds: Dataset, cfg: FrontendConfig | None = None, progress: bool = True
     found: list[Arrival] = []
     with tqdm(total=audio.frames, unit="sample", unit_scale=True, disable=not progress,
               desc=f"detect {audio.file}", leave=False) as bar:
-        for block in audio.blocks(cfg.block_size):
+        for block in audio.blocks(cfg.block_size, reuse=True):  # (push copies each block)
             try:
                 found += det.push(block)
             except AudioError as exc:  # (the detector does not know the file)
@@ -94,8 +95,9 @@ def check_recording(det: StreamingDetector, file: str, channel: int = 0, channel
 
 def to_arrivals(found: list[Arrival]) -> Arrivals:
     """Pack detector output into :class:`Arrivals`, sorted by (round, speaker)."""
-    rows = sorted(found, key=lambda a: (a.round, a.speaker))
-    col = lambda name, dtype: np.array([getattr(a, name) for a in rows], dtype=dtype)  # noqa: E731
+    rows = sorted(found, key=operator.itemgetter(0, 1))  # (round, speaker)
+    cols = dict(zip(Arrival._fields, zip(*rows))) if rows else dict.fromkeys(Arrival._fields, ())
+    col = lambda name, dtype: np.array(cols[name], dtype=dtype)  # noqa: E731
     return Arrivals(round=col("round", np.int64), speaker=col("speaker", np.int64), t_s=col("t_s", np.float64),
                     snr_db=col("snr_db", np.float64),
                     extra={"quality": col("quality", np.float64), "first_rel_db": col("rel_db", np.float64)})

@@ -119,7 +119,7 @@ class StreamingDetector:
         if period_s is None:
             raise ValueError("period_s is required with a list of chirp waveforms")
         self.fs_hz, self.period_s, self.first_s = float(fs_hz), float(period_s), first_s
-        self.mf = MatchedFilterBank(chirps, fs_hz, cfg.nfft, cfg.oversample, cfg.crosstalk_weight)
+        self.mf = MatchedFilterBank.shared(chirps, fs_hz, cfg.nfft, cfg.oversample, cfg.crosstalk_weight)
         self._chirps = chirps
         self.n_speakers = len(chirps)
         dt = self.mf.dt_s
@@ -127,7 +127,12 @@ class StreamingDetector:
         self._lookback = int(round(cfg.first_path_window_s / dt))
         self._n_pre = int(round(cfg.floor_window_s / dt))
         self._everyone = list(range(self.n_speakers))
-        self._picker = FirstPathPicker(self.mf, cfg, dt, self._n_pre, 10 ** (-DYNAMIC_RANGE_DB / 10))
+        # per-round constants (power ratios; the paths per fit)
+        self._dyn = 10 ** (-DYNAMIC_RANGE_DB / 10)
+        self._negligible = 10 ** (cfg.negligible_db / 10)
+        self._jump_clear = 10 ** (cfg.jump_crosstalk_db / 10)
+        self._max_paths = cfg.multipath_max_paths if cfg.multipath_fit else 1
+        self._picker = FirstPathPicker(self.mf, cfg, dt, self._n_pre, self._dyn)
         # data needed after a window: later paths (a chirp length) and their main lobes for the fit
         self._ahead = self.mf.n_chirp_dec + self.mf.main_lobe_dec + 8
         # per-round change of an arrival time: motion, plus 100 ppm of clock drift
@@ -420,11 +425,13 @@ class StreamingDetector:
         return _Plan(k, lo, hi, pred, max(need))
 
     def _pick(self, js: list[int], plan: _Plan, lo: list[int], hi: list[int], region: np.ndarray, zreg: np.ndarray,
-              bound: np.ndarray, origin: int, level: float) -> Picks:
+              bound: np.ndarray, origin: int, level: float,
+              windows: tuple[np.ndarray, np.ndarray] | None = None) -> Picks:
         """First-path picks of speakers ``js`` in their windows ``[lo[j], hi[j])`` of ``region`` (lag ``origin`` at 0).
 
         ``level``: the loudest recent pick's power (0: none yet). One row per speaker of ``js``
-        (:class:`frontend.picking.FirstPathPicker`).
+        (:class:`frontend.picking.FirstPathPicker`). ``windows``: ``lo``, ``hi`` of ``js`` as int64
+        arrays, when the caller has them.
         """
         cfg, n = self.cfg, region.shape[1]
         median, gate = [], []
@@ -436,8 +443,9 @@ class StreamingDetector:
             median.append(self._noise_floor(j, origin + lo_j, origin + hi_j) if few else math.nan)
             tr = self._tracks[j]
             gate.append(0.0 if tr is None else cfg.late_gate_s + cfg.late_gate_growth_s * (plan.k - tr.k - 1))
-        return self._picker.pick(js, region, zreg, bound, [lo[j] for j in js], [hi[j] for j in js], median, level,
-                                 [plan.pred_s[j] for j in js], gate, origin)
+        lo_js, hi_js = windows if windows is not None else ([lo[j] for j in js], [hi[j] for j in js])
+        return self._picker.pick(js, region, zreg, bound, lo_js, hi_js, median, level, [plan.pred_s[j] for j in js],
+                                 gate, origin)
 
     def _process_round(self, plan: _Plan) -> list[Arrival]:
         """Process round ``plan.k`` (:meth:`_plan`)."""
@@ -449,17 +457,17 @@ class StreamingDetector:
         zreg = self._round_env(origin, end, plan.need)
         region = kernels.power(zreg)
         lo, hi = [x - origin for x in plan.lo], [x - origin for x in plan.hi]
+        windows = np.array(lo, dtype=np.int64), np.array(hi, dtype=np.int64)
         # cross-talk bound: other speakers' envelope (max over a chirp length) times their leakage into us,
         # where the picks look (each window and the lookback before it)
-        bound = kernels.crosstalk_bound(region, self._leak, mf.n_chirp_dec,
-                                        np.array(lo, dtype=np.int64) - self._lookback, np.array(hi, dtype=np.int64))
+        bound = kernels.crosstalk_bound(region, self._leak, mf.n_chirp_dec, windows[0] - self._lookback, windows[1])
         # 1. first-path pick per speaker, gated against the track
         # (all speakers at once with the level before the round; a speaker whose floor the level raised
         # by an earlier speaker's pick changes is picked again -- only on noise-free input)
         level0 = self._level
-        picks = self._pick(self._everyone, plan, lo, hi, region, zreg, bound, origin, level0)
+        picks = self._pick(self._everyone, plan, lo, hi, region, zreg, bound, origin, level0, windows)
         status, index, snr_db = picks.status.tolist(), picks.index.tolist(), picks.snr_db.tolist()
-        dyn = 10 ** (-DYNAMIC_RANGE_DB / 10)
+        dyn = self._dyn
         kept = []  # speakers with a pick
         for j in range(self.n_speakers):
             if status[j] >= 0 and self._level != level0:
@@ -489,9 +497,8 @@ class StreamingDetector:
             rows = kept if len(kept) < self.n_speakers else slice(None)  # (a view, not a copy, for all)
             tau, amp, n_paths = mf.fit_first_paths(kept, region, zreg, [index[j] for j in kept], picks.later[rows],
                                                    picks.n_later[rows],
-                                                   cfg.multipath_max_paths if cfg.multipath_fit else 1,
-                                                   10 ** (cfg.negligible_db / 10), cfg.crosstalk_iterations, origin,
-                                                   cfg.leading_edge)
+                                                   self._max_paths, self._negligible, cfg.crosstalk_iterations,
+                                                   origin, cfg.leading_edge)
             first_tau = tau[:, 0].tolist()
         self._level *= 0.99  # the level forgets over ~100 rounds
         # 4. a reflection inside the first path's main lobe: fit two paths there, keep the earlier
@@ -524,7 +531,7 @@ class StreamingDetector:
                 pend = self._pending[j]
                 gate = cfg.late_gate_s + cfg.late_gate_growth_s * (k - tr.k - 1)
                 # never onto a pick that a neighbour's cross-talk could explain (it would pull the track)
-                clear = region[j, index[j]] >= bound[j, index[j]] * 10 ** (cfg.jump_crosstalk_db / 10)
+                clear = region[j, index[j]] >= bound[j, index[j]] * self._jump_clear
                 confirmed = clear and (snr_db[j] >= cfg.threshold_db + cfg.jump_extra_db or (
                     pend is not None and k - pend[0] <= cfg.jump_confirm_rounds
                     and abs(t_s - (pend[1] + (k - pend[0]) * tr.rate_s)) <= gate))

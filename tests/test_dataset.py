@@ -93,6 +93,8 @@ def test_hand_written_dataset_loads(tmp_path):
     assert ds.dimension == 2 and ds.speaker_ids == ["S0", "S1"]
     assert ds.audio.fs_hz == FS_HZ and ds.audio.channel == 1 and ds.audio.read(0, 10).shape == (10,)
     assert sum(len(b) for b in ds.audio.blocks(4096)) == FS_HZ
+    # one buffer reused: the same samples (channel 1 of 2; the last block shorter)
+    assert np.array_equal(np.concatenate([b.copy() for b in ds.audio.blocks(4096, reuse=True)]), ds.audio.read())
     assert ds.emission.period_s == 0.25 and ds.emission.clock == "stable"
     np.testing.assert_array_equal(ds.arrivals.round, [0, 0, 1])
     np.testing.assert_array_equal(ds.arrivals.speaker, [0, 1, 0])

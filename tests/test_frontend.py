@@ -16,7 +16,7 @@ import soundfile as sf
 from fgslam.cli.main import main as cli_main
 from fgslam.errors import AudioError
 from fgslam.tools.dataset import Audio, Chirp, Dataset, Emission, Speaker, load_dataset, save_dataset
-from frontend import kernels
+from frontend import kernels, matched
 from frontend.chirps import cross_talk_db, design_bank, waveform
 from frontend.config import FrontendConfig
 from frontend.matched import MatchedFilterBank
@@ -283,6 +283,30 @@ def test_streaming_equals_batch(block):
     batch, stream = run(x), run(x, block=block)
     assert [(a.round, a.speaker) for a in batch] == [(a.round, a.speaker) for a in stream]
     assert np.max(np.abs(np.array([a.t_s for a in batch]) - [a.t_s for a in stream])) < STREAM_TOL_S
+
+
+def test_shared_bank_and_direct_transforms_change_nothing(monkeypatch):
+    # detectors of the same chirps share one bank (its set-up paid once per process), which a run leaves as
+    # built; scipy.fft's transforms called without its dispatch give its results bit for bit
+    cfg = FrontendConfig()
+    det = StreamingDetector(CHIRPS, FS_HZ, cfg, period_s=PERIOD_S, first_s=0.1)
+    assert StreamingDetector(CHIRPS, FS_HZ, cfg, period_s=PERIOD_S).mf is det.mf
+    assert StreamingDetector(CHIRPS, FS_HZ, FrontendConfig(nfft=16384), period_s=PERIOD_S).mf is not det.mf
+    assert StreamingDetector(CHIRPS[:3], FS_HZ, cfg, period_s=PERIOD_S).mf is not det.mf
+    truth = schedule(20)
+    x = recording(CHIRPS, FS_HZ, truth, 2.3, echoes=[[(0.0015, 0.8)]] * 4, noise_std=1e-3, seed=5)
+    found = det.push(x) + det.flush()
+    assert len(found) == 4 * 20 and np.max(np.abs(errors(found, truth))) < ECHO_TOL_S
+    fresh = MatchedFilterBank(CHIRPS, FS_HZ, cfg.nfft, cfg.oversample, cfg.crosstalk_weight)
+    assert vars(fresh).keys() == vars(det.mf).keys()
+    for name, value in vars(fresh).items():
+        assert np.array_equal(value, getattr(det.mf, name)), name
+    if matched._POCKETFFT is None:
+        pytest.skip("scipy.fft's pocketfft not reachable here: the public functions are used")
+    segment = x[12344:12344 + fresh.nfft]
+    direct = fresh.baseband(segment, 12344)
+    monkeypatch.setattr(matched, "_POCKETFFT", None)
+    assert np.array_equal(direct, fresh.baseband(segment, 12344))
 
 
 @pytest.mark.parametrize("lost_after_rounds", [1, 2])

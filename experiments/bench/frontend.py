@@ -7,7 +7,8 @@ dataset: detection rate, median and 95th-percentile absolute range error
 over 10 cm, and speed as multiples of real time in CPU time (``time.process_time``,
 one thread; batch includes the set-up and reading the FLAC file, streaming the set-up
 and feeding 4096-sample blocks from memory; "read x" is reading the file alone, which
-batch includes and streaming does not).
+batch includes and streaming does not; the set-up's filter bank is built once per chirp
+bank and process, in the first row of each speaker count: ``MatchedFilterBank.shared``).
 
 Simulated datasets are cached in /tmp/fgslam-bench-cache/bank-<digest of the chirp bank design>.
 

@@ -149,11 +149,16 @@ class Audio:
             raise self._unreadable(exc) from None
         return data[:, self.channel]
 
-    def blocks(self, blocksize: int, start: int = 0) -> Iterator[np.ndarray]:
-        """Yield consecutive blocks of ``blocksize`` samples (the last may be shorter)."""
+    def blocks(self, blocksize: int, start: int = 0, reuse: bool = False) -> Iterator[np.ndarray]:
+        """Yield consecutive blocks of ``blocksize`` samples (the last may be shorter).
+
+        ``reuse``: every block is a view of one buffer that the next block overwrites (no copy
+        per block), for a caller that is done with a block when it asks for the next one.
+        """
+        out = np.empty((blocksize, self.channels)) if reuse else None
         try:
-            for block in sf.blocks(str(self.path), blocksize=blocksize, start=start,
-                                   dtype="float64", always_2d=True):
+            for block in sf.blocks(str(self.path), blocksize=None if reuse else blocksize, start=start,
+                                   dtype="float64", always_2d=True, out=out):
                 yield block[:, self.channel]
         except (sf.LibsndfileError, RuntimeError) as exc:
             raise self._unreadable(exc) from None
