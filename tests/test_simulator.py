@@ -103,6 +103,9 @@ def test_bad_scenarios_refused(tmp_path):
         Scenario(dimension=3, speaker_heights_m=[1.0, 3.0])
     with pytest.raises(ConfigError, match="expected it only in 3D"):
         Scenario(dimension=2, speaker_heights_m=[1.0, 2.0])
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="speaker_directivity = .*, expected a pattern coefficient in 0..1"):
+            Scenario(speaker_directivity=bad)
     with pytest.raises(ConfigError, match="too short for a"):
         simulate(Scenario(rt60_s=0.05, duration_s=1.0), tmp_path / "short", progress=False)
     (tmp_path / "full").mkdir()
