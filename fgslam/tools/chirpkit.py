@@ -45,6 +45,9 @@ _HEADER = """\
 # positions you know ([[speakers]] position = [...]) and, optionally, first_s under
 # [emission]; then 'fgslam run {name}'.
 # Live instead: 'fgslam online {name} --input DEVICE --out DIR' (only this file is read).
+# Placement: face the speakers into the room, and keep them about 1 m or more from the floor
+# and the ceiling: a surface close behind or below a speaker puts its echo inside the chirp's
+# main lobe (docs/frontend.md, "Known limits").
 """
 
 
