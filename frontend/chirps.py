@@ -37,6 +37,13 @@ def waveform(chirp: Chirp, fs_hz: float, root: Path | None = None) -> np.ndarray
             raise AudioError(f"{chirp.file}: unreadable chirp file ({' '.join(str(exc).split())})") from None
         if rate != int(round(fs_hz)):
             raise AudioError(f"{chirp.file}: sample rate {rate} Hz, expected the recording's {fs_hz:g} Hz")
+        if data.shape[1] != 1:
+            raise AudioError(f"{chirp.file}: {data.shape[1]} channels, expected a mono chirp waveform")
+        if not np.all(np.isfinite(data)):
+            i = int(np.argmax(~np.isfinite(data[:, 0])))
+            raise AudioError(f"{chirp.file}: sample {i} is {data[i, 0]}, expected finite samples")
+        if len(data) and not np.any(data):
+            raise AudioError(f"{chirp.file}: every sample is 0, expected the chirp's waveform")
         return chirp.amplitude * data[:, 0]
     n = int(round(chirp.duration_s * fs_hz))
     return lfm_at(chirp, np.arange(n) / fs_hz)

@@ -86,6 +86,34 @@ class _Plan(NamedTuple):
     need: int
 
 
+def check_chirps(ds: Dataset, fs_hz: float) -> list[np.ndarray]:
+    """The speakers' chirp waveforms at ``fs_hz``, checked for detection (``AudioError`` with one line).
+
+    Each needs ``MIN_CHIRP_SAMPLES`` samples or more, and the emission period twice the longest
+    chirp or more: a round's windows hold its chirps, their echoes and a look-back before them
+    (a chirp nearly a period long left no room for them: a crash, or a detector stuck in acquisition).
+    A ``first_s`` is to be inside the recording (when there is a file).
+    """
+    if ds.emission is None:
+        raise AudioError("dataset.toml: missing table [emission], required to detect arrivals")
+    chirps = [waveform(s.chirp, fs_hz, ds.root) for s in ds.speakers]
+    for spk, c in zip(ds.speakers, chirps):
+        if len(c) < MIN_CHIRP_SAMPLES:
+            raise AudioError(f"dataset.toml: speaker '{spk.id}': chirp of {len(c)} samples at {fs_hz:g} Hz, "
+                             f"expected at least {MIN_CHIRP_SAMPLES} (a matched filter needs a waveform)")
+    longest = max(range(len(chirps)), key=lambda j: len(chirps[j]))
+    chirp_s = len(chirps[longest]) / fs_hz
+    if ds.emission.period_s < 2 * chirp_s:
+        raise AudioError(f"dataset.toml: emission.period_s = {ds.emission.period_s:g} s, expected at least twice "
+                         f"the longest chirp ({2 * chirp_s:g} s; speaker '{ds.speakers[longest].id}' plays "
+                         f"{chirp_s:g} s)")
+    first_s = ds.emission.first_s
+    if ds.audio is not None and first_s is not None and first_s >= ds.audio.duration_s:
+        raise AudioError(f"dataset.toml: emission.first_s = {first_s:g} s, expected a time inside the recording "
+                         f"({ds.audio.file}: {ds.audio.duration_s:g} s)")
+    return chirps
+
+
 class StreamingDetector:
     """Matched filter, first-path picking and round association over a stream of blocks.
 
@@ -105,13 +133,7 @@ class StreamingDetector:
                  period_s: float | None = None, first_s: float | None = None, speed_of_sound_mps: float = 343.0):
         self.cfg = cfg = cfg or FrontendConfig()
         if isinstance(source, Dataset):
-            if source.emission is None:
-                raise AudioError("dataset.toml: missing table [emission], required to detect arrivals")
-            chirps = [waveform(s.chirp, fs_hz, source.root) for s in source.speakers]
-            for spk, c in zip(source.speakers, chirps):
-                if len(c) < MIN_CHIRP_SAMPLES:
-                    raise AudioError(f"dataset.toml: speaker '{spk.id}': chirp of {len(c)} samples at {fs_hz:g} Hz, "
-                                     f"expected at least {MIN_CHIRP_SAMPLES} (a matched filter needs a waveform)")
+            chirps = check_chirps(source, fs_hz)
             period_s, first_s = source.emission.period_s, source.emission.first_s
             speed_of_sound_mps = source.speed_of_sound_mps
         else:

@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import logging
 
+import numpy as np
+
 from fgslam.errors import AudioError
 from fgslam.tools.dataset import load_dataset
+from frontend.stream import check_chirps
 
 log = logging.getLogger(__name__)
 
@@ -23,9 +26,18 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     ds = load_dataset(args.dataset)
     if ds.audio is not None:
-        decoded = sum(len(block) for block in ds.audio.blocks(1 << 16))  # a corrupt stream fails here
+        decoded = 0
+        for block in ds.audio.blocks(1 << 16):  # a corrupt stream fails here
+            bad = ~np.isfinite(block)
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise AudioError(f"{ds.audio.file}: sample {decoded + i} ({(decoded + i) / ds.audio.fs_hz:.3f} s) is "
+                                 f"{block[i]}, expected finite audio samples")
+            decoded += len(block)
         if decoded < ds.audio.frames:
             raise AudioError(f"{ds.audio.file}: decodes to {decoded} of the {ds.audio.frames} samples its "
                              "header announces (truncated file?)")
+        if ds.emission is not None:
+            check_chirps(ds, ds.audio.fs_hz)  # what the frontend needs of the chirps and the schedule
     print(f"{args.dataset}: valid fgslam dataset (version 1, {ds.dimension}D, {len(ds.speakers)} speakers)")
     return 0

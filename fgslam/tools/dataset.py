@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import shutil
 import tomllib
 from collections.abc import Iterator
@@ -265,6 +266,11 @@ _TOP_KEYS = {"format", "version", "name", "dimension", "speed_of_sound_mps", "au
              "speakers", "start", "odometry"}
 
 
+#: a speaker id: it names files (particle-filter maps, a kit's tracks) and leads CSV rows, so letters, digits,
+#: '_', '-' and '.' (not first), at most 64 characters
+SPEAKER_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
+
+
 def is_safe_name(name: str) -> bool:
     """True when ``name`` can name a results folder: no path separators, no '..', no outer blanks."""
     return not any(bad in name for bad in ("/", "\\", "..")) and name.strip() == name
@@ -383,8 +389,9 @@ def _load_speakers(k: "_Keys", dimension: int) -> list[Speaker]:
             raise DatasetError(f"{TOML_NAME}: key '{where}' is not a table, expected [[speakers]] tables")
         s = _Keys(entry, TOML_NAME, prefix=where + ".")
         sid = s.get("id", str)
-        if not sid:
-            raise DatasetError(f"{TOML_NAME}: key '{where}.id' is empty, expected a text id")
+        if not SPEAKER_ID.fullmatch(sid):
+            raise DatasetError(f"{TOML_NAME}: key '{where}.id' = {sid!r}, expected an id of letters, digits, '_', '-' "
+                               "and '.' (not first), at most 64 characters (ids name files and lead CSV rows)")
         if sid in seen:
             raise DatasetError(f"{TOML_NAME}: key '{where}.id' = '{sid}' is a duplicate speaker id")
         seen.add(sid)
