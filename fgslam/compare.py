@@ -34,6 +34,11 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
     unknown = [b for b in backends if b not in BACKENDS]
     if unknown or not backends:
         raise FgslamError(f"--backends: '{','.join(unknown)}' unknown, expected some of {', '.join(BACKENDS)}")
+    twice = sorted({b for b in backends if backends.count(b) > 1})
+    if twice:
+        raise FgslamError(f"--backends: {', '.join(twice)} given twice, expected each backend once")
+    if out_dir is not None and Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise FgslamError(f"{out_dir}: exists and is not a folder, expected a results folder (--out)")
     load_run_config(config)  # refuse a bad configuration before any work
     loaded = [load_dataset(d) for d in datasets]
     latest = out_dir is None
@@ -50,10 +55,14 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
             try:
                 run_dataset(load_dataset(ds_dir), backend, run_dir, config=config, progress=progress)
                 records.append(load_run(ds, backend, run_dir))
-            except FgslamError as exc:
-                log.warning("%s on %s failed: %s", backend, ds.name, exc)
+            except Exception as exc:  # noqa: BLE001 - a failed run is a row of the report, the others go on
+                error = str(exc) if isinstance(exc, FgslamError) else \
+                    f"internal error ({type(exc).__name__}: {' '.join(str(exc).split())}); please report it"
+                if not isinstance(exc, FgslamError):
+                    log.debug("%s on %s", backend, ds.name, exc_info=True)
+                log.warning("%s on %s failed: %s", backend, ds.name, error)
                 failed.append(f"{backend} on {folder}")  # (the folder: two datasets may share a name)
-                records.append(load_run(ds, backend, run_dir, error=str(exc)))
+                records.append(load_run(ds, backend, run_dir, error=error))
     html_path, md_path = write_report(records, out_dir)
     if latest:
         point_latest(out_dir)  # only once the report is complete

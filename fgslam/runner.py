@@ -115,6 +115,9 @@ def run_dataset(dataset: str | Path | Dataset, backend: str, out_dir: str | Path
 
         # 2. frontend, when only audio is there
         detected = ds.arrivals is None and ds.audio is not None
+        if not detected and ds.audio is not None and sections["frontend"] != type(sections["frontend"])():
+            log.warning("%s: the dataset has %s, so the [frontend] settings of this run are not used (detect "
+                        "again with 'fgslam detect DATASET --force --config FILE')", ds.name, ARRIVALS)
         if detected:
             from frontend.pipeline import detect
 

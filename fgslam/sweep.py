@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from fgslam.config import read_toml, section_from_dict
-from fgslam.errors import ConfigError
+from fgslam.errors import ConfigError, FgslamError
 from fgslam.sim.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -139,7 +139,11 @@ def run_sweep(spec: SweepSpec, scheduler: str | None = None, n_workers: int = 2,
                                host="127.0.0.1", dashboard_address=None, silence_logs=logging.WARNING)
         client = Client(cluster)
     else:
-        client = Client(scheduler)
+        try:
+            client = Client(scheduler)
+        except (ValueError, TypeError) as exc:  # (a malformed address; an unreachable one is an OSError)
+            raise FgslamError(f"--scheduler {scheduler!r}: {' '.join(str(exc).split())}; expected a Dask "
+                              "scheduler address such as tcp://HOST:8786") from None
     rows: list[dict[str, Any]] = []
     try:
         futures = {client.submit(run_task, t, spec.backends, spec.config, pure=False): i

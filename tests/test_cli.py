@@ -88,6 +88,13 @@ def test_scenario_file_and_flags(tmp_path):
      "[graph] reference_speaker = 'S9', expected one of S0, S1, S2, S3"),
     (["simulate", "/nonexistent/x", "--dimension", "2", "--speaker-positions", "1,1,1", "2,2,1.2", "3,3,1.2",
       "4,1,1.2"], "in 2D every speaker is at height_m = 1.2"),
+    # these were tracebacks (pyroomacoustics' "source must be added inside the room", ZeroDivisionError)
+    (["simulate", "/nonexistent/x", "--height-m", "5"], "height_m = 5.0, expected a height inside the room"),
+    (["simulate", "/nonexistent/x", "--truth-rate-hz", "0"], "truth_rate_hz = 0.0, expected a positive rate"),
+    (["simulate", "/nonexistent/x", "--band-hz", "20000", "20100"], "expected a band that gives each of the 4"),
+    (["online", str(DATA / "room2d"), "--out", "/nonexistent/out", "--fs-hz", "44100"], "--fs-hz is for --input"),
+    (["sweep", str(DATA.parent / "experiments" / "sweeps" / "reverb_snr.toml"), "--scheduler", "notanaddress"],
+     "--scheduler 'notanaddress': missing port number"),
 ])
 def test_bad_input_one_line_exit_2(args, expected):
     res = run_cli(*args)
@@ -176,3 +183,90 @@ def test_detect_creates_nothing_before_its_checks(tmp_path, capsys):
     out = tmp_path / "sub" / "a.csv"
     assert main(["-q", "detect", str(tmp_path / "no_dataset"), "--out", str(out)]) == 2
     assert not (tmp_path / "sub").exists() and not (tmp_path / "no_dataset").exists()
+
+
+def _copy_room(tmp_path: Path) -> Path:
+    import shutil
+
+    shutil.copytree(DATA / "room2d", tmp_path / "r")
+    return tmp_path / "r"
+
+
+def _edit(path: Path, old: str, new: str, count: int = 1) -> None:
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, count))
+
+
+def test_chirps_the_frontend_cannot_use_are_refused_up_front(tmp_path):
+    """A period under twice the chirp (a traceback, or a detector stuck for minutes), an all-zero chirp file
+    (an IndexError): validate, detect and run each say so in one line."""
+    import numpy as np
+    import soundfile as sf
+
+    ds = _copy_room(tmp_path)
+    _edit(ds / "dataset.toml", "duration_s = 0.01", "duration_s = 0.09")
+    silent = _copy_room(tmp_path / "s")
+    sf.write(silent / "zero.wav", np.zeros(480), 48000)
+    toml = (silent / "dataset.toml").read_text()
+    start = toml.index("[speakers.chirp]")
+    end = toml.index("[[speakers]]", start)
+    (silent / "dataset.toml").write_text(toml[:start] + '[speakers.chirp]\nkind = "file"\nfile = "zero.wav"\n\n'
+                                         + toml[end:])
+    for folder, expected in ((ds, "emission.period_s = 0.1 s, expected at least twice the longest chirp"),
+                             (silent, "zero.wav: every sample is 0")):
+        for args in (["validate", str(folder)], ["detect", str(folder), "--out", str(tmp_path / "a.csv")],
+                     ["run", str(folder), "--out", str(tmp_path / "out")]):
+            res = run_cli(*args)
+            assert res.returncode == 2 and expected in res.stderr, (args, res.stderr)
+            assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert not (tmp_path / "out").exists() and not (tmp_path / "a.csv").exists()
+
+
+def test_unsafe_speaker_id_refused(tmp_path):
+    """An id names files (the pf backend's maps): '../x' wrote outside --out."""
+    ds = _copy_room(tmp_path)
+    _edit(ds / "dataset.toml", 'id = "S1"', 'id = "../../x"')
+    res = run_cli("validate", str(ds))
+    assert res.returncode == 2 and "key 'speakers[1].id' = '../../x', expected an id of letters" in res.stderr
+
+
+def test_outputs_never_replace_the_dataset_own_files(tmp_path):
+    ds = _copy_room(tmp_path)
+    before = (ds / "groundtruth" / "speakers.csv").read_text()
+    res = run_cli("detect", str(ds), "--force", "--out", str(ds / "audio.flac"))
+    assert res.returncode == 2 and "is one of the dataset's own input files" in res.stderr
+    res = run_cli("run", str(ds), "--out", str(ds / "groundtruth"))
+    assert res.returncode == 2 and "is the dataset's own folder (or its groundtruth/)" in res.stderr
+    assert (ds / "groundtruth" / "speakers.csv").read_text() == before
+    assert run_cli("validate", str(ds)).returncode == 0
+
+
+def test_odometry_gap_refused(tmp_path):
+    """12 s without odometry rows used to be interpolated in a straight line: 85 cm RMSE, exit 0."""
+    ds = _copy_room(tmp_path)
+    lines = (ds / "odometry.csv").read_text().splitlines()
+    (ds / "odometry.csv").write_text("\n".join(lines[:300] + lines[900:]) + "\n")
+    res = run_cli("run", str(ds), "--out", str(tmp_path / "out"), "--no-progress")
+    assert res.returncode == 2 and "odometry.csv: no rows between t = 5.96 and 17.98 s" in res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_compare_goes_on_after_an_internal_error(tmp_path, monkeypatch):
+    """A run that fails for any reason is a row of the report (an unexpected exception used to end compare
+    with a traceback and a half-written folder)."""
+    import fgslam.compare as cmp
+
+    real = cmp.run_dataset
+
+    def flaky(ds, backend, out, **kw):
+        if backend == "isam2":
+            raise ValueError("simulated defect")
+        return real(ds, backend, out, **kw)
+
+    monkeypatch.setattr(cmp, "run_dataset", flaky)
+    result = cmp.compare([DATA / "room2d"], ["batch", "isam2"], out_dir=tmp_path / "cmp", progress=False)
+    assert result.failed == ["isam2 on room2d"]
+    summary = result.md_path.read_text()
+    assert "internal error (ValueError: simulated defect)" in summary
+    assert (tmp_path / "cmp" / "room2d" / "batch" / "trajectory.tum").is_file()

@@ -107,6 +107,8 @@ def interpolate_odometry(ds: Dataset, t_s: np.ndarray) -> tuple[np.ndarray, np.n
 
 #: odometry may start or end this much inside the span of the rounds (s) before it is refused
 ODOMETRY_SLACK_S = 1.0
+#: the longest odometry gap interpolated over, s
+ODOMETRY_GAP_S = 1.0
 
 
 def _check_coverage(ds: Dataset, t_pose: np.ndarray) -> None:
@@ -116,6 +118,13 @@ def _check_coverage(ds: Dataset, t_pose: np.ndarray) -> None:
         raise SolverError(f"odometry.csv: covers {odo.t_s[0]:.2f}..{odo.t_s[-1]:.2f} s in {len(odo)} row(s), but "
                           f"the rounds span {t_pose[0]:.2f}..{t_pose[-1]:.2f} s; expected odometry over the "
                           "recording (or run without it: --set graph.use_odometry=false)")
+    gaps = np.diff(odo.t_s)
+    i = int(np.argmax(gaps))
+    if gaps[i] > ODOMETRY_GAP_S and odo.t_s[i] < t_pose[-1] and odo.t_s[i + 1] > t_pose[0]:
+        # (interpolated across it in a straight line, the motion there would be made up: 85 cm RMSE for a 12 s gap)
+        raise SolverError(f"odometry.csv: no rows between t = {odo.t_s[i]:.2f} and {odo.t_s[i + 1]:.2f} s (a "
+                          f"{gaps[i]:.2f} s gap inside the rounds), expected rows at most {ODOMETRY_GAP_S:g} s apart "
+                          "(or run without it: --set graph.use_odometry=false)")
 
 
 def build_rounds(ds: Dataset, use_odometry: bool = True) -> Rounds:

@@ -10,7 +10,7 @@ from pathlib import Path
 from fgslam.cli import out_path
 from fgslam.errors import FgslamError
 from fgslam.runner import load_run_config
-from fgslam.tools.dataset import ARRIVALS, load_dataset, save_arrivals
+from fgslam.tools.dataset import ARRIVALS, input_files, load_dataset, save_arrivals
 from frontend.pipeline import FrontendConfig, detect
 
 log = logging.getLogger(__name__)
@@ -41,6 +41,8 @@ def run(args: argparse.Namespace) -> int:
     # a run configuration (every section checked as fgslam run checks it); detect uses its [frontend]
     cfg = load_run_config(args.config)["frontend"] if args.config else FrontendConfig()
     ds = load_dataset(args.dataset)
+    if out.resolve() in input_files(ds):
+        raise FgslamError(f"{out}: is one of the dataset's own input files, expected a new file for the arrivals")
     # before the detection, without creating anything: the nearest existing folder must take the file
     parent = next(p for p in [out.parent, *out.parent.parents] if p.exists())
     if not parent.is_dir() or not os.access(parent, os.W_OK):

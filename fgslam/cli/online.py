@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import logging
 import sys
 
@@ -46,7 +47,7 @@ def add_parser(sub) -> None:
     p.add_argument("--input", type=_device, default=None, metavar="DEVICE",
                    help="live input: sounddevice device index or name substring (needs: pip install "
                         "'fgslam[live]'); list devices with 'python -m sounddevice'")
-    p.add_argument("--fs-hz", type=float, default=48000.0, help="sample rate of --input, Hz (default 48000)")
+    p.add_argument("--fs-hz", type=float, default=None, help="sample rate of --input, Hz (default 48000)")
     p.add_argument("--channel", type=int, default=None,
                    help="0-based input channel of the microphone for --input (default 0)")
     p.add_argument("--no-odometry", action="store_true", help="do not feed odometry.csv")
@@ -79,11 +80,15 @@ def run(args: argparse.Namespace) -> int:
         ds = load_description(args.dataset)
         ds.emission.first_s = None  # the live recording clock starts now: no rough first emission
         channel = args.channel if args.channel is not None else 0
-        source = SoundDeviceSource(args.input, args.fs_hz, sections["online"].block_size, channel)
+        fs_hz = 48000.0 if args.fs_hz is None else args.fs_hz
+        if not (math.isfinite(fs_hz) and fs_hz >= 8000):
+            raise ConfigError(f"--fs-hz {fs_hz:g}: expected the sound card's sample rate, 8000 Hz or more")
+        source = SoundDeviceSource(args.input, fs_hz, sections["online"].block_size, channel)
     else:
-        if args.channel is not None:
-            raise ConfigError("--channel is for --input; a recording's channel is key 'audio.channel' "
-                              "in dataset.toml")
+        for flag, value, instead in (("--channel", args.channel, "key 'audio.channel' in dataset.toml"),
+                                     ("--fs-hz", args.fs_hz, "the audio file's own rate")):
+            if value is not None:
+                raise ConfigError(f"{flag} is for --input; a recording's is {instead}")
         ds = load_dataset(args.dataset)
     show = sys.stderr.isatty() if args.status is None else args.status
     line = StatusLine(sys.stderr, sections["online"].status_interval_s, sections["online"].sigma_interval_s) \

@@ -8,6 +8,7 @@ kept and re-run.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -79,6 +80,8 @@ class Scenario:
     subtype: str = _opt("PCM_16", "FLAC sample format (PCM_16 or PCM_24)")
 
     def __post_init__(self) -> None:
+        top_m = self.room_m[2] if len(self.room_m) == 3 else math.inf  # (a bad room_m is reported below)
+        n_spk = max(self.speakers, 1)
         check = [
             (self.seed >= 0, "seed", "a non-negative integer"),
             (is_safe_name(self.name), "name", "a name without '/', '\\' or '..' (it names result folders)"),
@@ -100,6 +103,15 @@ class Scenario:
             (self.latency_ms >= 0, "latency_ms", "a number >= 0"),
             (0 <= self.speaker_directivity <= 1, "speaker_directivity", "a pattern coefficient in 0..1"),
             (self.subtype in ("PCM_16", "PCM_24"), "subtype", "PCM_16 or PCM_24"),
+            (self.max_image_order >= 0, "max_image_order", "an order >= 0"),
+            (0 < self.height_m < top_m, "height_m", f"a height inside the room (0..{top_m:g} m)"),
+            (self.truth_rate_hz > 0, "truth_rate_hz", "a positive rate in Hz"),
+            (self.odometry_rate_hz > 0, "odometry_rate_hz", "a positive rate in Hz"),
+            (math.isfinite(self.speed_of_sound_mps) and self.speed_of_sound_mps > 0, "speed_of_sound_mps",
+             "a positive speed in m/s"),
+            (len(self.band_hz) != 2 or (self.band_hz[1] - self.band_hz[0]) / n_spk * self.chirp_s >= 10, "band_hz",
+             f"a band that gives each of the {n_spk} chirps a sweep of 10 / chirp_s = "
+             f"{10 / max(self.chirp_s, 1e-9):.0f} Hz or more (time x bandwidth >= 10)"),
             (all(min(self.room_m[:2]) > 2 * m for m in (self.path_margin_m, self.speaker_margin_m)),
              "path_margin_m", "margins that leave room inside the room"),
         ]

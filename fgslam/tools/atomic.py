@@ -87,8 +87,11 @@ def output_dir(path: str | os.PathLike, dataset_root: str | os.PathLike | None =
     out = Path(path)
     if out.exists() and not out.is_dir():
         raise FgslamError(f"{out}: exists and is not a folder, expected a results folder")
-    if dataset_root is not None and out.resolve() == Path(dataset_root).resolve():
-        raise FgslamError(f"{out}: is the dataset's own folder, expected a separate results folder")
+    if dataset_root is not None and out.resolve() in (Path(dataset_root).resolve(),
+                                                      (Path(dataset_root) / "groundtruth").resolve()):
+        # (a run's speakers.csv and arrivals.csv would replace the dataset's, or its truth)
+        raise FgslamError(f"{out}: is the dataset's own folder (or its groundtruth/), expected a separate results "
+                          "folder")
     created = not out.exists()
     if not created and any(out.iterdir()):
         logging.getLogger(__name__).warning("%s: not empty; files there that this run does not write stay as "

@@ -271,6 +271,14 @@ _TOP_KEYS = {"format", "version", "name", "dimension", "speed_of_sound_mps", "au
 SPEAKER_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
 
 
+def input_files(ds: Dataset) -> set[Path]:
+    """The files of ``ds`` that a run reads (resolved paths): a run must not write over any of them."""
+    names = [TOML_NAME, TDOA, ODOMETRY, GT_TRAJECTORY, GT_SPEAKERS, GT_ARRIVALS]
+    names += [str(ds.audio.file)] if ds.audio is not None else []
+    names += [str(s.chirp.file) for s in ds.speakers if s.chirp is not None and s.chirp.kind == "file"]
+    return {(ds.root / n).resolve() for n in names}
+
+
 def is_safe_name(name: str) -> bool:
     """True when ``name`` can name a results folder: no path separators, no '..', no outer blanks."""
     return not any(bad in name for bad in ("/", "\\", "..")) and name.strip() == name

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as _dt
+import logging
 import os
 from pathlib import Path
 
@@ -34,10 +35,18 @@ def point_latest(run_dir: str | Path) -> Path:
     run_dir = Path(run_dir)
     link = run_dir.parent / LATEST
     tmp = run_dir.parent / f".{LATEST}.{os.getpid()}.tmp"
+    if link.exists() and not link.is_symlink():  # (not ours to replace: the results are written, say so only)
+        logging.getLogger(__name__).warning("%s: exists and is not a link, left as it is (results in %s)", link,
+                                            run_dir)
+        return link
     if tmp.is_symlink() or tmp.exists():
         tmp.unlink()
     tmp.symlink_to(run_dir.name, target_is_directory=True)
-    os.replace(tmp, link)
+    try:
+        os.replace(tmp, link)
+    except OSError:
+        tmp.unlink()
+        raise
     return link
 
 
