@@ -122,9 +122,11 @@ def verdict(records: list[RunRecord]) -> str:
             continue
         vals.sort(key=lambda v: v[1])
         best, best_v = vals[0]
-        others = ", ".join(f"{v / best_v:.1f}x lower than {b} ({v * 100:.1f} cm)" if best_v > 0 else b
-                           for b, v in vals[1:])
-        parts.append(f"{best} has the lowest {what}: {best_v * 100:.1f} cm, {others}")
+        # (within 5 %: on a par, not "1.0x lower")
+        others = ", ".join(f"{b} {v * 100:.1f} cm ("
+                           + ("on a par" if v <= 1.05 * best_v else f"{v / best_v:.1f}x" if best_v > 0 else "higher")
+                           + ")" for b, v in vals[1:])
+        parts.append(f"{best} has the lowest {what}: {best_v * 100:.1f} cm; {others}")
     failed = [f"{r.backend} failed ({r.error})" for r in records if r.error is not None]
     return "; ".join(parts + failed) or "no comparable results"
 
