@@ -161,10 +161,11 @@ def datasets(draw) -> Dataset:
         return Chirp(f0_hz=f0_hz, f1_hz=draw(st.floats(1, 20000).filter(lambda f: f != f0_hz)),
                      duration_s=draw(st.floats(1e-4, 1)), taper=draw(st.floats(0, 1)))
 
-    speakers = [Speaker(id=i, position=draw(st.none() | vec),
-                        position_sigma_m=draw(st.floats(0, 10)), latency_s=draw(st.none() | finite),
-                        chirp=sweep())
-                for i in ids]
+    positions = [draw(st.none() | vec) for _ in ids]
+    speakers = [Speaker(id=i, position=pos,  # (a sigma belongs to a known position: without one it is refused)
+                        position_sigma_m=0.0 if pos is None else draw(st.floats(0, 10)),
+                        latency_s=draw(st.none() | finite), chirp=sweep())
+                for i, pos in zip(ids, positions)]
 
     def times(n, strict):
         t = np.cumsum(draw(st.lists(st.floats(1e-3 if strict else 0, 10), min_size=n, max_size=n)))

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import tomllib
 from pathlib import Path
 
 from fgslam.cli import out_path
 from fgslam.config import read_toml
 from fgslam.errors import ConfigError
-from fgslam.runner import BACKENDS, load_run_config, run_dataset
+from fgslam.runner import BACKENDS, RECORD_SECTION, load_run_config, run_dataset
 from fgslam.tools.dataset import load_dataset
 from fgslam.tools.layout import new_run_dir, point_latest
+
+log = logging.getLogger(__name__)
 
 
 def add_parser(sub) -> None:
@@ -64,6 +67,14 @@ def run(args: argparse.Namespace) -> int:
     if not progress:
         overrides.append("isam2.progress=false")
     doc = apply_overrides(doc, overrides)
+    record = doc.get(RECORD_SECTION)
+    unknown = sorted(set(record) - {"backend", "dataset"}) if isinstance(record, dict) else []
+    if unknown:
+        raise ConfigError(f"{args.config or '--set'}: [{RECORD_SECTION}] {', '.join(unknown)}: unknown keys; "
+                          f"[{RECORD_SECTION}] only records an earlier run's backend and dataset")
+    if isinstance(record, dict) and record.get("backend") not in (None, args.backend):
+        log.warning("%s: [%s] records an earlier run with backend '%s'; this run uses --backend %s (the record "
+                    "is not a setting)", args.config or "--set", RECORD_SECTION, record["backend"], args.backend)
     # checked before any work, and named by its file (and --set where that changed it)
     where = " with ".join(w for w in (args.config, "--set" if args.overrides else "") if w) or "--set"
     sections = load_run_config(doc, where)

@@ -403,6 +403,9 @@ def _load_speakers(k: "_Keys", dimension: int) -> list[Speaker]:
         if sid in seen:
             raise DatasetError(f"{TOML_NAME}: key '{where}.id' = '{sid}' is a duplicate speaker id")
         seen.add(sid)
+        if "position_sigma_m" in entry and "position" not in entry:
+            raise DatasetError(f"{TOML_NAME}: key '{where}.position_sigma_m' without '{where}.position', expected "
+                               "the uncertainty of a known position beside it")
         chirp = None
         if "chirp" in entry:
             chirp = _load_chirp(s.table("chirp"), f"{where}.chirp")
