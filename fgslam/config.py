@@ -51,7 +51,7 @@ def section_from_dict(cls: type, doc: dict, where: str) -> Any:
     for key, value in doc.items():
         if key not in fields:
             raise ConfigError(f"{where}: unknown key '{key}', expected one of {', '.join(fields)}")
-        values[key] = _coerce(value, hints[key], f"{where} {key}")
+        values[key] = _coerce(value, hints[key], f"{where} {key}" if where.endswith("]") else f"{where}: {key}")
     try:
         obj = cls(**values)
     except (TypeError, ValueError) as exc:
