@@ -84,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(fs_hz) and fs_hz >= 8000):
             raise ConfigError(f"--fs-hz {fs_hz:g}: expected the sound card's sample rate, 8000 Hz or more")
         source = SoundDeviceSource(args.input, fs_hz, sections["online"].block_size, channel)
+        source.check()  # sounddevice installed, the device and channel there: before anything is said or built
     else:
         for flag, value, instead in (("--channel", args.channel, "key 'audio.channel' in dataset.toml"),
                                      ("--fs-hz", args.fs_hz, "the audio file's own rate")):

@@ -144,7 +144,8 @@ class SoundDeviceSource(AudioSource):
         self.dropped_blocks = 0
         self.overflows = 0
 
-    def _raw(self) -> Iterator[Block]:
+    def check(self):
+        """The ``sounddevice`` module and the device's description, or ``AudioError`` (before a stream opens)."""
         try:
             import sounddevice as sd
         except (ImportError, OSError):  # OSError: the PortAudio library itself is missing
@@ -158,6 +159,11 @@ class SoundDeviceSource(AudioSource):
         if not 0 <= self.channel < channels:
             raise AudioError(f"--input {self.device}: channel {self.channel} asked, the device "
                              f"'{info['name']}' has {channels} input channel(s)")
+        return sd, info
+
+    def _raw(self) -> Iterator[Block]:
+        sd, info = self.check()
+        channels = int(info["max_input_channels"])
         q: queue.Queue = queue.Queue(maxsize=self.queue_blocks)
         clock = {"next": 0, "adc0": None}
 
