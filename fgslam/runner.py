@@ -65,6 +65,12 @@ def _factor_graph(solver: str) -> Callable[[Dataset, dict, Path, bool], Estimate
             return (solve_batch if solver == "batch" else solve_isam2)(ds, sections)
         from fgslam.backend.pairwise import solve_pairwise
 
+        graph = sections["graph"]
+        unused = [k for k, on in (("estimate_latency", graph.estimate_latency), ("clock", graph.clock != "dataset"))
+                  if on]
+        if unused:  # (range differences carry no emission offsets or latencies: the [pairwise] model has none)
+            log.warning("%s: [graph] %s not used: tdoa.csv is solved by the [pairwise] model", ds.name,
+                        ", ".join(unused))
         return solve_pairwise(ds, sections["pairwise"], solver=solver)
     return solve
 
