@@ -26,12 +26,23 @@ def _workers(text: str) -> int:
     return n
 
 
+def _file_format() -> str:
+    """The sweep file's format, from :mod:`fgslam.sweep`'s docstring (one source for both)."""
+    import fgslam.sweep
+
+    doc = fgslam.sweep.__doc__ or ""
+    start = doc.find("A sweep file is TOML")
+    end = doc.find("One Dask task")
+    return doc[start:end].rstrip().replace("TOML::", "TOML:") if start >= 0 and end > start else ""
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("sweep", help="Monte-Carlo sweep of simulation parameters on a Dask cluster",
                        description="Run the grid of simulation parameters x backends x seeds in SWEEP.toml on "
                                    "Dask distributed (a local cluster on loopback by default), then write "
                                    "sweep.csv, summary.md and one plot per parameter. Failed runs are listed, "
-                                   "not fatal. See fgslam.sweep for the file format.")
+                                   "and make the exit code 1.",
+                       epilog=_file_format(), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", metavar="SWEEP.toml", help="sweep description ([sweep], [base], [grid], [config])")
     p.add_argument("--out", metavar="DIR", type=out_path, default=None,
                    help="output folder (default: results/sweep/<date_time>/, with a 'latest' link)")
