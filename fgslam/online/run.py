@@ -32,7 +32,7 @@ import numpy as np
 
 from fgslam.backend.init import warm_up as warm_up_backend
 from fgslam.config import sections_to_toml
-from fgslam.errors import DatasetError, FgslamError
+from fgslam.errors import AudioError, DatasetError, FgslamError
 from fgslam.estimate import Estimate
 from fgslam.online.session import OnlineSession, PoseUpdate
 from fgslam.online.source import AudioSource, Block, OdometryStream, RecordingSource
@@ -204,7 +204,11 @@ def stream_rounds(ds: Dataset, source: Iterable[Block], fs_hz: float, session: O
                 # 2. frontend, 3. session
                 expected += len(samples)
                 now_s = expected / fs_hz
-                feed(det.push(samples), t_in, now_s)
+                try:
+                    found = det.push(samples)
+                except AudioError as exc:  # (the detector does not know the file)
+                    raise AudioError(f"{source.name}: {exc}") from None
+                feed(found, t_in, now_s)
                 if now_s >= next_rss:
                     stats.rss_mb.append((now_s, rss_mb() or 0.0, session.n_rounds))
                     next_rss = now_s + rss_every_s

@@ -53,6 +53,9 @@ class AudioSource:
         recorded at ``speed`` times real time; None = as fast as possible.
     """
 
+    #: what the source reads, for messages about its samples
+    name = "the input"
+
     def __init__(self, fs_hz: float, block_size: int, speed: float | None = None):
         if block_size < 1:
             raise ValueError(f"block_size = {block_size}, expected >= 1")
@@ -90,6 +93,7 @@ class RecordingSource(AudioSource):
     def __init__(self, audio: Audio, block_size: int = 512, speed: float | None = None):
         super().__init__(audio.fs_hz, block_size, speed)
         self.audio = audio
+        self.name = str(audio.file)
 
     def _raw(self) -> Iterator[Block]:
         n = self.block_size
@@ -141,6 +145,7 @@ class SoundDeviceSource(AudioSource):
                  queue_blocks: int = 64):
         super().__init__(fs_hz, block_size, None)  # the card paces itself
         self.device, self.channel, self.queue_blocks = device, int(channel), int(queue_blocks)
+        self.name = f"--input {device}"
         self.dropped_blocks = 0
         self.overflows = 0
 
