@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -48,6 +49,10 @@ def compute_metrics(ds: Dataset, est: Estimate, mask: np.ndarray | None = None) 
     truth = ds.truth.trajectory
     if truth is not None and len(est.t_s):
         out, alignment = trajectory_errors(est.t_s, est.position_m, truth.t_s, truth.position_m, mask=mask)
+        if not out:
+            logging.getLogger(__name__).warning(
+                "groundtruth/trajectory.csv: covers %.2f..%.2f s, the estimate %.2f..%.2f s: no pose to score, "
+                "so metrics.json has no trajectory error", truth.t_s[0], truth.t_s[-1], est.t_s[0], est.t_s[-1])
     if ds.truth.speakers and est.speakers:
         out.update(speaker_errors(est.speakers, ds.truth.speakers,
                                   known={s.id for s in ds.speakers if s.position is not None}, alignment=alignment))
