@@ -107,7 +107,10 @@ def run_task(task: dict[str, Any], backends: list[str], config: dict[str, Any]) 
     rows = []
     with tempfile.TemporaryDirectory(prefix="fgslam-sweep-") as tmp:
         ds_dir = Path(tmp) / "dataset"
-        simulate(section_from_dict(Scenario, task, "scenario"), ds_dir, progress=False)
+        try:
+            simulate(section_from_dict(Scenario, task, "scenario"), ds_dir, progress=False)
+        except FgslamError as exc:  # a grid point the simulator refuses: a row per backend, not a worker's traceback
+            return [{**task, "backend": b, "error": " ".join(str(exc).split())[:300]} for b in backends]
         ds = load_dataset(ds_dir)
         for backend in backends:
             row: dict[str, Any] = {**task, "backend": backend, "error": ""}
@@ -133,6 +136,11 @@ def run_sweep(spec: SweepSpec, scheduler: str | None = None, n_workers: int = 2,
     from tqdm import tqdm
 
     tasks = spec.tasks()
+    # Dask's own INFO lines (workers starting, tasks failing with their tracebacks) are not the sweep's report:
+    # the failures are rows of the results; -v shows them
+    if not log.isEnabledFor(logging.DEBUG):
+        for name in ("distributed", "dask"):
+            logging.getLogger(name).setLevel(logging.ERROR)
     cluster = None
     if scheduler is None:
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
