@@ -42,6 +42,8 @@ def config_sections() -> dict[str, type]:
 
 #: the table of a written config.toml that records the run (backend, dataset); skipped when read back
 RECORD_SECTION = "run"
+#: what such a record holds: the run's backend and dataset (online runs add their speed and odometry source)
+RECORD_KEYS = ("backend", "dataset", "speed", "odometry")
 
 
 def load_run_config(config: dict | str | Path | None, where: str = "config") -> dict[str, Any]:

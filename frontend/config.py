@@ -121,3 +121,16 @@ class FrontendConfig:
         if not self.lookahead_s >= 0:
             raise ConfigError(f"[frontend] lookahead_s = {self.lookahead_s!r}, expected >= 0 s "
                               "(a value over ~20 ms waits for whole search windows)")
+
+
+def min_period_s(chirp_s: float, cfg: FrontendConfig | None = None) -> float:
+    """The shortest emission period the detector works with for chirps of ``chirp_s`` (s).
+
+    Twice the chirp (a round's segment holds its chirps and what follows them; a chirp of 0.09 s
+    among 0.01 s ones crashed at a 0.12 s period), and the chirp plus the windows before each
+    arrival (``floor_window_s`` + ``first_path_window_s``): 10 ms chirps at a 0.02 / 0.03 / 0.04 /
+    0.05 s period gave 22 / 57 / 97 / 100 % detection (4 speakers, RT60 0.3 s, 14 Dec 2026), and
+    periods of about a chirp left the detector stuck in acquisition.
+    """
+    cfg = cfg or FrontendConfig()
+    return max(2 * chirp_s, chirp_s + cfg.floor_window_s + cfg.first_path_window_s)

@@ -41,7 +41,7 @@ from fgslam.errors import AudioError
 from fgslam.tools.dataset import Dataset
 from frontend import kernels
 from frontend.chirps import waveform
-from frontend.config import FrontendConfig
+from frontend.config import FrontendConfig, min_period_s
 from frontend.matched import MatchedFilterBank
 from frontend.picking import FirstPathPicker, Picks
 from frontend.rounds import Track, fold_phases, round_start_phase
@@ -86,13 +86,12 @@ class _Plan(NamedTuple):
     need: int
 
 
-def check_chirps(ds: Dataset, fs_hz: float) -> list[np.ndarray]:
+def check_chirps(ds: Dataset, fs_hz: float, cfg: FrontendConfig | None = None) -> list[np.ndarray]:
     """The speakers' chirp waveforms at ``fs_hz``, checked for detection (``AudioError`` with one line).
 
-    Each needs ``MIN_CHIRP_SAMPLES`` samples or more, and the emission period twice the longest
-    chirp or more: a round's windows hold its chirps, their echoes and a look-back before them
-    (a chirp nearly a period long left no room for them: a crash, or a detector stuck in acquisition).
-    A ``first_s`` is to be inside the recording (when there is a file).
+    Each needs ``MIN_CHIRP_SAMPLES`` samples or more, and the emission period
+    :func:`frontend.config.min_period_s` of the longest chirp or more. A ``first_s`` is to be
+    inside the recording (when there is a file).
     """
     if ds.emission is None:
         raise AudioError("dataset.toml: missing table [emission], required to detect arrivals")
@@ -103,10 +102,11 @@ def check_chirps(ds: Dataset, fs_hz: float) -> list[np.ndarray]:
                              f"expected at least {MIN_CHIRP_SAMPLES} (a matched filter needs a waveform)")
     longest = max(range(len(chirps)), key=lambda j: len(chirps[j]))
     chirp_s = len(chirps[longest]) / fs_hz
-    if ds.emission.period_s < 2 * chirp_s:
-        raise AudioError(f"dataset.toml: emission.period_s = {ds.emission.period_s:g} s, expected at least twice "
-                         f"the longest chirp ({2 * chirp_s:g} s; speaker '{ds.speakers[longest].id}' plays "
-                         f"{chirp_s:g} s)")
+    need_s = min_period_s(chirp_s, cfg)
+    if ds.emission.period_s < need_s - 1.5 / fs_hz:  # (a sample's rounding of a nominal chirp_s is not refused)
+        raise AudioError(f"dataset.toml: emission.period_s = {ds.emission.period_s:g} s, expected at least "
+                         f"{need_s:.4g} s for chirps of {chirp_s:.4g} s (speaker '{ds.speakers[longest].id}' plays the "
+                         "longest; the detector needs twice the chirp, and the chirp plus its windows)")
     first_s = ds.emission.first_s
     if ds.audio is not None and first_s is not None and first_s >= ds.audio.duration_s:
         raise AudioError(f"dataset.toml: emission.first_s = {first_s:g} s, expected a time inside the recording "
@@ -133,7 +133,7 @@ class StreamingDetector:
                  period_s: float | None = None, first_s: float | None = None, speed_of_sound_mps: float = 343.0):
         self.cfg = cfg = cfg or FrontendConfig()
         if isinstance(source, Dataset):
-            chirps = check_chirps(source, fs_hz)
+            chirps = check_chirps(source, fs_hz, cfg)
             period_s, first_s = source.emission.period_s, source.emission.first_s
             speed_of_sound_mps = source.speed_of_sound_mps
         else:

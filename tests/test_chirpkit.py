@@ -62,7 +62,7 @@ def test_emission_track_is_the_chirp_every_period():
 @pytest.mark.parametrize("args,expected", [
     (["0"], "speakers = 0, expected at least 1"),
     (["4", "--band-hz", "16500", "25000"], "band_hz = [16500.0, 25000.0]"),
-    (["4", "--period-s", "0.05"], "chirp_s = 0.03, expected 0 < chirp_s <= period_s / 2 = 0.025"),
+    (["4", "--period-s", "0.05"], "chirp_s = 0.03, expected a chirp that period_s = 0.05 can hold"),
     (["4", "--period-s", "0"], "period_s = 0.0, expected a positive period"),
     (["4", "--period-s", "0.10001"], "expected a whole number"),
     (["2", "--ids", "A,A"], "ids = 'A,A', expected 2 different"),

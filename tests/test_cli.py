@@ -199,8 +199,8 @@ def _edit(path: Path, old: str, new: str, count: int = 1) -> None:
 
 
 def test_chirps_the_frontend_cannot_use_are_refused_up_front(tmp_path):
-    """A period under twice the chirp (a traceback, or a detector stuck for minutes), an all-zero chirp file
-    (an IndexError): validate, detect and run each say so in one line."""
+    """A period too short for the chirps (a traceback, poor detection, or a detector stuck for minutes), an
+    all-zero chirp file (an IndexError): validate, detect and run each say so in one line."""
     import numpy as np
     import soundfile as sf
 
@@ -213,7 +213,11 @@ def test_chirps_the_frontend_cannot_use_are_refused_up_front(tmp_path):
     end = toml.index("[[speakers]]", start)
     (silent / "dataset.toml").write_text(toml[:start] + '[speakers.chirp]\nkind = "file"\nfile = "zero.wav"\n\n'
                                          + toml[end:])
-    for folder, expected in ((ds, "emission.period_s = 0.1 s, expected at least twice the longest chirp"),
+    short = _copy_room(tmp_path / "p")  # 10 ms chirps every 30 ms: 57 % detection; every 11 ms: stuck
+    _edit(short / "dataset.toml", "period_s = 0.1", "period_s = 0.03")
+    (short / "groundtruth" / "arrivals.csv").unlink()  # (its rounds follow the true period)
+    for folder, expected in ((ds, "emission.period_s = 0.1 s, expected at least 0.18 s for chirps of 0.09 s"),
+                             (short, "emission.period_s = 0.03 s, expected at least 0.04 s for chirps of 0.01 s"),
                              (silent, "zero.wav: every sample is 0")):
         for args in (["validate", str(folder)], ["detect", str(folder), "--out", str(tmp_path / "a.csv")],
                      ["run", str(folder), "--out", str(tmp_path / "out")]):
@@ -223,12 +227,21 @@ def test_chirps_the_frontend_cannot_use_are_refused_up_front(tmp_path):
     assert not (tmp_path / "out").exists() and not (tmp_path / "a.csv").exists()
 
 
-def test_unsafe_speaker_id_refused(tmp_path):
-    """An id names files (the pf backend's maps): '../x' wrote outside --out."""
+def test_speaker_ids_are_text_but_name_no_path(tmp_path):
+    """Ids are any text a CSV row holds (the format: "unique text id"); an id '../../x' made the pf backend
+    write outside --out, '#S0' was read back from speakers.csv as a comment."""
     ds = _copy_room(tmp_path)
     _edit(ds / "dataset.toml", 'id = "S1"', 'id = "../../x"')
+    _edit(ds / "groundtruth" / "speakers.csv", "\nS1,", "\n../../x,")
+    (ds / "groundtruth" / "arrivals.csv").unlink()  # (its ids too; optional)
+    out = tmp_path / "deep" / "er" / "out"
+    res = run_cli("run", str(ds), "--backend", "pf", "--out", str(out), "--no-progress")
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in (out / "maps").iterdir() if p.suffix == ".npy") == ["S2.npy", "S3.npy", "_.._x_0.npy"]
+    assert not list(tmp_path.glob("**/x.npy")) and "../../x" in (out / "speakers.csv").read_text()
+    _edit(ds / "dataset.toml", 'id = "../../x"', 'id = "#S1"')
     res = run_cli("validate", str(ds))
-    assert res.returncode == 2 and "key 'speakers[1].id' = '../../x', expected an id of letters" in res.stderr
+    assert res.returncode == 2 and "key 'speakers[1].id' = '#S1', expected a text id that a CSV row holds" in res.stderr
 
 
 def test_outputs_never_replace_the_dataset_own_files(tmp_path):

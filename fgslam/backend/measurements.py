@@ -118,9 +118,10 @@ def _check_coverage(ds: Dataset, t_pose: np.ndarray) -> None:
         raise SolverError(f"odometry.csv: covers {odo.t_s[0]:.2f}..{odo.t_s[-1]:.2f} s in {len(odo)} row(s), but "
                           f"the rounds span {t_pose[0]:.2f}..{t_pose[-1]:.2f} s; expected odometry over the "
                           "recording (or run without it: --set graph.use_odometry=false)")
-    gaps = np.diff(odo.t_s)
+    # the largest gap among those overlapping the rounds (one outside them does not matter)
+    gaps = np.where((odo.t_s[:-1] < t_pose[-1]) & (odo.t_s[1:] > t_pose[0]), np.diff(odo.t_s), 0.0)
     i = int(np.argmax(gaps))
-    if gaps[i] > ODOMETRY_GAP_S and odo.t_s[i] < t_pose[-1] and odo.t_s[i + 1] > t_pose[0]:
+    if gaps[i] > ODOMETRY_GAP_S:
         # (interpolated across it in a straight line, the motion there would be made up: 85 cm RMSE for a 12 s gap)
         raise SolverError(f"odometry.csv: no rows between t = {odo.t_s[i]:.2f} and {odo.t_s[i + 1]:.2f} s (a "
                           f"{gaps[i]:.2f} s gap inside the rounds), expected rows at most {ODOMETRY_GAP_S:g} s apart "

@@ -10,7 +10,7 @@ from pathlib import Path
 from fgslam.cli import out_path
 from fgslam.config import read_toml
 from fgslam.errors import ConfigError
-from fgslam.runner import BACKENDS, RECORD_SECTION, load_run_config, run_dataset
+from fgslam.runner import BACKENDS, RECORD_KEYS, RECORD_SECTION, load_run_config, run_dataset
 from fgslam.tools.dataset import load_dataset
 from fgslam.tools.layout import new_run_dir, point_latest
 
@@ -68,10 +68,10 @@ def run(args: argparse.Namespace) -> int:
         overrides.append("isam2.progress=false")
     doc = apply_overrides(doc, overrides)
     record = doc.get(RECORD_SECTION)
-    unknown = sorted(set(record) - {"backend", "dataset"}) if isinstance(record, dict) else []
+    unknown = sorted(set(record) - set(RECORD_KEYS)) if isinstance(record, dict) else []
     if unknown:
         raise ConfigError(f"{args.config or '--set'}: [{RECORD_SECTION}] {', '.join(unknown)}: unknown keys; "
-                          f"[{RECORD_SECTION}] only records an earlier run's backend and dataset")
+                          f"[{RECORD_SECTION}] only records an earlier run ({', '.join(RECORD_KEYS)})")
     if isinstance(record, dict) and record.get("backend") not in (None, args.backend):
         log.warning("%s: [%s] records an earlier run with backend '%s'; this run uses --backend %s (the record "
                     "is not a setting)", args.config or "--set", RECORD_SECTION, record["backend"], args.backend)

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         if decoded < ds.audio.frames:
             raise AudioError(f"{ds.audio.file}: decodes to {decoded} of the {ds.audio.frames} samples its "
                              "header announces (truncated file?)")
-        if ds.emission is not None:
+        if ds.emission is not None and ds.arrivals is None:  # (with arrivals.csv the frontend does not run)
             check_chirps(ds, ds.audio.fs_hz)  # what the frontend needs of the chirps and the schedule
     print(f"{args.dataset}: valid fgslam dataset (version 1, {ds.dimension}D, {len(ds.speakers)} speakers)")
     return 0

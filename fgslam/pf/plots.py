@@ -13,6 +13,7 @@ import numpy as np  # noqa: E402
 
 from fgslam.pf.gridmap import SpeakerMap  # noqa: E402
 from fgslam.tools.atomic import atomic_path, write_text  # noqa: E402
+from fgslam.tools.dataset import file_stem  # noqa: E402
 
 MAPS_DIR = "maps"
 
@@ -37,15 +38,16 @@ def save_maps(out_dir: Path, maps: dict[str, SpeakerMap], truth: dict[str, np.nd
     folder.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     meta = {}
-    for sid, m in maps.items():
-        npy = folder / f"{sid}.npy"
+    for index, (sid, m) in enumerate(maps.items()):
+        stem = file_stem(sid, index)  # (ids are text: the file name must stay in the folder)
+        npy = folder / f"{stem}.npy"
         with atomic_path(npy) as tmp:
             with open(tmp, "wb") as fh:
                 np.save(fh, m.loglik.astype(np.float32))
-        png = folder / f"{sid}.png"
+        png = folder / f"{stem}.png"
         heat_map(m, sid, png, None if truth is None else truth.get(sid), trajectory_m)
         written += [npy, png]
-        meta[sid] = {"origin_m": m.grid.origin_m.tolist(), "cell_m": m.grid.cell_m, "shape": list(m.grid.shape),
+        meta[sid] = {"file": f"{stem}.npy", "origin_m": m.grid.origin_m.tolist(), "cell_m": m.grid.cell_m, "shape": list(m.grid.shape),
                      "n_rings": m.n_rings, "peak_m": m.peak_m.tolist(), "centroid99_m": m.centroid_m.tolist(),
                      "content": "accumulated ring log-likelihood, float32, C order, cell i centre = "
                                 "origin_m + i * cell_m"}

@@ -14,6 +14,7 @@ from typing import Literal
 
 from fgslam.errors import ConfigError
 from fgslam.tools.dataset import is_safe_name
+from frontend.config import min_period_s
 
 
 def _opt(default, help: str, **kw):
@@ -93,8 +94,9 @@ class Scenario:
             (0 <= self.known_speakers <= self.speakers, "known_speakers", f"0..{self.speakers}"),
             (len(self.band_hz) == 2 and 0 < self.band_hz[0] < self.band_hz[1] < self.fs_hz / 2, "band_hz",
              f"low < high below the Nyquist frequency {self.fs_hz / 2:g} Hz"),
-            (0 < self.chirp_s <= self.period_s / 2, "chirp_s",
-             "a duration above 0 and at most period_s / 2 (the frontend needs a period of twice the chirp)"),
+            (0 < self.chirp_s and min_period_s(self.chirp_s) <= self.period_s + 1e-9, "chirp_s",
+             f"a duration above 0 that period_s = {self.period_s!r} can hold (the detector needs a period of "
+             f"{min_period_s(max(self.chirp_s, 0.0)):.4g} s for it: frontend.config.min_period_s)"),
             (0 <= self.taper <= 1, "taper", "a fraction in 0..1"),
             (self.period_s > 0, "period_s", "a positive period in s"),
             (self.duration_s > self.first_s + self.period_s, "duration_s", "longer than first_s + period_s"),
@@ -104,7 +106,7 @@ class Scenario:
             (0 <= self.speaker_directivity <= 1, "speaker_directivity", "a pattern coefficient in 0..1"),
             (self.subtype in ("PCM_16", "PCM_24"), "subtype", "PCM_16 or PCM_24"),
             (self.max_image_order >= 0, "max_image_order", "an order >= 0"),
-            (0 < self.height_m < top_m, "height_m", f"a height inside the room (0..{top_m:g} m)"),
+            (self.dimension == 3 or 0 < self.height_m < top_m, "height_m", f"a height inside the room (0..{top_m:g} m)"),
             (self.truth_rate_hz > 0, "truth_rate_hz", "a positive rate in Hz"),
             (self.odometry_rate_hz > 0, "odometry_rate_hz", "a positive rate in Hz"),
             (math.isfinite(self.speed_of_sound_mps) and self.speed_of_sound_mps > 0, "speed_of_sound_mps",

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,8 +20,9 @@ import tomli_w
 
 from fgslam.errors import ConfigError
 from fgslam.tools.atomic import atomic_dir, check_new_dir
-from fgslam.tools.dataset import SPEAKER_ID, Audio, Chirp, Dataset, Emission, Speaker, dataset_toml
+from fgslam.tools.dataset import Audio, Chirp, Dataset, Emission, Speaker, dataset_toml
 from frontend.chirps import DEFAULT_BAND_HZ, DESIGNS, cross_talk_db, design_bank, emission_track
+from frontend.config import min_period_s
 
 log = logging.getLogger(__name__)
 
@@ -28,6 +30,8 @@ log = logging.getLogger(__name__)
 #: "Known limits": 1.17 kHz per chirp gave 10.6 mm median error where 1.75 kHz gave 3.1-3.3 mm, RT60 0.3 s)
 NARROW_CHIRP_HZ = 1500.0
 PLAY_ALL = "play_all.wav"
+#: a speaker id of a kit names its file play_<id>.wav: letters, digits, '_', '-', '.' (not first), and not "all"
+KIT_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
 MAX_LOOP_S = 600.0  #: the files loop without a seam: ten minutes is plenty (and 8 channels stay under WAV's 4 GiB)
 #: least sweep x duration of a chirp: below it the bank's chirps are hardly chirps (and N is far too large)
 MIN_TIME_BANDWIDTH = 10.0
@@ -103,8 +107,9 @@ def write_kit(out: str | Path, n_speakers: int, band_hz: tuple[float, float] = D
               (fs_hz >= 8000, "fs_hz", fs_hz, "a sample rate >= 8000 Hz"),
               (0 < lo < hi < fs_hz / 2, "band_hz", list(band_hz), f"0 < low < high < {fs_hz / 2:g} Hz (Nyquist)"),
               (math.isfinite(period_s) and period_s > 0, "period_s", period_s, "a positive period in s"),
-              (0 < chirp_s <= period_s / 2, "chirp_s", chirp_s,
-               f"0 < chirp_s <= period_s / 2 = {period_s / 2:g} (the frontend's rule: frontend.stream.check_chirps)"),
+              (0 < chirp_s and min_period_s(chirp_s) <= period_s + 1e-9, "chirp_s", chirp_s,
+               f"a chirp that period_s = {period_s:g} can hold (the detector needs a period of "
+               f"{min_period_s(max(chirp_s, 0.0)):.4g} s for it: frontend.config.min_period_s)"),
               (chirp_s * fs_hz >= MIN_CHIRP_SAMPLES, "chirp_s", chirp_s,
                f"at least {MIN_CHIRP_SAMPLES} samples at {fs_hz} Hz"),
               (rough_sweep_hz * chirp_s >= MIN_TIME_BANDWIDTH, "speakers", n_speakers,
@@ -116,7 +121,7 @@ def write_kit(out: str | Path, n_speakers: int, band_hz: tuple[float, float] = D
               (rt60_s is None or (math.isfinite(rt60_s) and rt60_s > 0), "rt60_s", rt60_s, "a positive time in s"),
               (len(ids) == n_speakers and len(set(ids)) == n_speakers, "ids", ",".join(ids),
                f"{n_speakers} different ids"),
-              (all(SPEAKER_ID.fullmatch(i) and i != "all" for i in ids), "ids", ",".join(ids),
+              (all(KIT_ID.fullmatch(i) and i != "all" for i in ids), "ids", ",".join(ids),
                "ids of letters, digits, '_', '-' and '.' (not first), at most 64 each, none 'all' (they name files)")]
     for ok, key, value, expected in checks:
         if not ok:

@@ -266,9 +266,17 @@ _TOP_KEYS = {"format", "version", "name", "dimension", "speed_of_sound_mps", "au
              "speakers", "start", "odometry"}
 
 
-#: a speaker id: it names files (particle-filter maps, a kit's tracks) and leads CSV rows, so letters, digits,
-#: '_', '-' and '.' (not first), at most 64 characters
-SPEAKER_ID = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
+#: a speaker id is any text (the format: "unique text id") that a CSV row can hold as it is: no comma, quote,
+#: control character or outer blank, and no '#' first (a comment line); it names no file as it is (file_stem)
+SPEAKER_ID = re.compile(r"(?!#)[^,\"\x00-\x1f\x7f]+")
+
+
+def file_stem(speaker_id: str, index: int) -> str:
+    """A file name stem for a speaker's files: its id where that is a safe name, else a safe variant ending in
+    ``index`` (a number unique among the files written together): ids are text, and a file name must not climb
+    out of its folder."""
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", speaker_id)[:64].lstrip(".")
+    return speaker_id if safe == speaker_id and safe else f"{safe or 'speaker'}_{index}"
 
 
 def input_files(ds: Dataset) -> set[Path]:
@@ -397,9 +405,9 @@ def _load_speakers(k: "_Keys", dimension: int) -> list[Speaker]:
             raise DatasetError(f"{TOML_NAME}: key '{where}' is not a table, expected [[speakers]] tables")
         s = _Keys(entry, TOML_NAME, prefix=where + ".")
         sid = s.get("id", str)
-        if not SPEAKER_ID.fullmatch(sid):
-            raise DatasetError(f"{TOML_NAME}: key '{where}.id' = {sid!r}, expected an id of letters, digits, '_', '-' "
-                               "and '.' (not first), at most 64 characters (ids name files and lead CSV rows)")
+        if not SPEAKER_ID.fullmatch(sid) or sid.strip() != sid:
+            raise DatasetError(f"{TOML_NAME}: key '{where}.id' = {sid!r}, expected a text id that a CSV row holds as "
+                               "it is: no comma, quote, control character or outer blank, no '#' first")
         if sid in seen:
             raise DatasetError(f"{TOML_NAME}: key '{where}.id' = '{sid}' is a duplicate speaker id")
         seen.add(sid)
