@@ -101,7 +101,7 @@ class Scenario:
             (self.period_s > 0, "period_s", "a positive period in s"),
             (self.duration_s > self.first_s + self.period_s, "duration_s", "longer than first_s + period_s"),
             (self.speed_mps >= 0, "speed_mps", "a speed >= 0"),
-            (0 <= self.drop_rate < 1, "drop_rate", "a probability in 0..1"),
+            (0 <= self.drop_rate < 1, "drop_rate", "a probability in 0..1, below 1 (some chirps must play)"),
             (self.latency_ms >= 0, "latency_ms", "a number >= 0"),
             (0 <= self.speaker_directivity <= 1, "speaker_directivity", "a pattern coefficient in 0..1"),
             (self.subtype in ("PCM_16", "PCM_24"), "subtype", "PCM_16 or PCM_24"),

@@ -343,6 +343,8 @@ def load_dataset(root: str | Path) -> Dataset:
     if "audio" in doc:
         a = k.table("audio")
         audio_file = a.get("file", str)
+        if not audio_file.strip():
+            raise DatasetError(f"{TOML_NAME}: key 'audio.file' is empty, expected the recording's file name")
         ds.audio = Audio(path=root / audio_file, channel=a.get("channel", int, default=0), file=audio_file)
         if ds.audio.channel < 0:
             raise DatasetError(f"{TOML_NAME}: key 'audio.channel' = {ds.audio.channel}, "

@@ -194,10 +194,10 @@ def util_dataset(flight_csv: str | Path, anchors_npz: str | Path, unknown_anchor
     n_anchors = len(anchors)
     for a in unknown_anchors:
         if not 0 <= a < n_anchors:
-            raise DatasetError(f"unknown anchor id {a}, expected ids 0..{n_anchors - 1}")
+            raise DatasetError(f"{Path(anchors_npz).name}: unknown anchor id {a}, expected ids 0..{n_anchors - 1}")
     if len(set(unknown_anchors)) > n_anchors - 4:
-        raise DatasetError(f"{len(set(unknown_anchors))} of {n_anchors} anchors declared unknown, "
-                           "expected at least 4 known anchors to fix the 3D map frame")
+        raise DatasetError(f"{Path(anchors_npz).name}: {len(set(unknown_anchors))} of {n_anchors} anchors declared "
+                           "unknown, expected at least 4 known anchors to fix the 3D map frame")
     cols = read_util_csv(flight_csv)
 
     # TDOA stream: ids must be integers naming anchors of the npz
