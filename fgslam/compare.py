@@ -8,6 +8,7 @@ from typing import NamedTuple
 
 from fgslam.errors import FgslamError
 from fgslam.runner import BACKENDS, load_run_config, run_dataset
+from fgslam.tools.atomic import check_results_dir
 from fgslam.tools.dataset import load_dataset
 from fgslam.tools.layout import new_run_dir, point_latest, unique_name
 from fgslam.tools.report import load_run, write_report
@@ -37,8 +38,8 @@ def compare(datasets: list[str | Path], backends: list[str], out_dir: str | Path
     twice = sorted({b for b in backends if backends.count(b) > 1})
     if twice:
         raise FgslamError(f"--backends: {', '.join(twice)} given twice, expected each backend once")
-    if out_dir is not None and Path(out_dir).exists() and not Path(out_dir).is_dir():
-        raise FgslamError(f"{out_dir}: exists and is not a folder, expected a results folder (--out)")
+    if out_dir is not None:
+        check_results_dir(out_dir)
     load_run_config(config)  # refuse a bad configuration before any work
     loaded = [load_dataset(d) for d in datasets]
     latest = out_dir is None

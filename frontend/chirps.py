@@ -8,7 +8,7 @@ import numpy as np
 import soundfile as sf
 
 from fgslam.errors import AudioError
-from fgslam.tools.dataset import Chirp
+from fgslam.tools.dataset import Chirp, check_finite
 
 #: default band of the chirp bank: near-inaudible for most adults, below 24 kHz Nyquist at 48 kHz
 DEFAULT_BAND_HZ = (16500.0, 23500.0)
@@ -39,9 +39,7 @@ def waveform(chirp: Chirp, fs_hz: float, root: Path | None = None) -> np.ndarray
             raise AudioError(f"{chirp.file}: sample rate {rate} Hz, expected the recording's {fs_hz:g} Hz")
         if data.shape[1] != 1:
             raise AudioError(f"{chirp.file}: {data.shape[1]} channels, expected a mono chirp waveform")
-        if not np.all(np.isfinite(data)):
-            i = int(np.argmax(~np.isfinite(data[:, 0])))
-            raise AudioError(f"{chirp.file}: sample {i} is {data[i, 0]}, expected finite samples")
+        check_finite(data[:, 0], name=str(chirp.file))
         if len(data) and not np.any(data):
             raise AudioError(f"{chirp.file}: every sample is 0, expected the chirp's waveform")
         return chirp.amplitude * data[:, 0]

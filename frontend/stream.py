@@ -38,7 +38,7 @@ import numpy as np
 import scipy.ndimage
 
 from fgslam.errors import AudioError
-from fgslam.tools.dataset import Dataset
+from fgslam.tools.dataset import Dataset, check_finite
 from frontend import kernels
 from frontend.chirps import waveform
 from frontend.config import FrontendConfig, min_period_s
@@ -224,9 +224,7 @@ class StreamingDetector:
             # the block copied behind the kept audio in the pass that counts its clipped samples
             clipped, peak = kernels.clip_count(block, self.cfg.clip_level, self._room(len(block)))
             if not math.isfinite(peak):  # (NaN or inf: a float WAV can hold them; the matched filter cannot)
-                i = self.samples_seen + int(np.flatnonzero(~np.isfinite(block))[0])
-                raise AudioError(f"sample {i} ({i / self.fs_hz:.3f} s) is {block[i - self.samples_seen]}, "
-                                 "expected finite audio samples")
+                check_finite(block, self.samples_seen, self.fs_hz)
             self.clipped += clipped
             self.peak_abs = max(self.peak_abs, peak)
         self.samples_seen += len(block)

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-from pathlib import Path
 
 from fgslam.cli import out_path
-from fgslam.errors import FgslamError
 from fgslam.sweep import aggregate, load_sweep, run_sweep
+from fgslam.tools.atomic import check_results_dir
 from fgslam.tools.layout import new_run_dir, point_latest
 from fgslam.tools.report import write_sweep
 
@@ -56,8 +55,8 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     spec = load_sweep(args.sweep)
-    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
-        raise FgslamError(f"{args.out}: exists and is not a folder, expected a results folder (--out)")
+    if args.out is not None:
+        check_results_dir(args.out)
     rows = run_sweep(spec, scheduler=args.scheduler, n_workers=args.workers, progress=not args.no_progress)
     out = args.out or new_run_dir("sweep")
     written = write_sweep(rows, aggregate(rows, spec), spec.grid, spec.backends, out)

@@ -5,10 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 
-import numpy as np
-
 from fgslam.errors import AudioError
-from fgslam.tools.dataset import load_dataset
+from fgslam.tools.dataset import check_finite, load_dataset
 from frontend.stream import check_chirps
 
 log = logging.getLogger(__name__)
@@ -28,11 +26,7 @@ def run(args: argparse.Namespace) -> int:
     if ds.audio is not None:
         decoded = 0
         for block in ds.audio.blocks(1 << 16):  # a corrupt stream fails here
-            bad = ~np.isfinite(block)
-            if bad.any():
-                i = int(np.argmax(bad))
-                raise AudioError(f"{ds.audio.file}: sample {decoded + i} ({(decoded + i) / ds.audio.fs_hz:.3f} s) is "
-                                 f"{block[i]}, expected finite audio samples")
+            check_finite(block, decoded, ds.audio.fs_hz, ds.audio.file)
             decoded += len(block)
         if decoded < ds.audio.frames:
             raise AudioError(f"{ds.audio.file}: decodes to {decoded} of the {ds.audio.frames} samples its "

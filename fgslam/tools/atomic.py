@@ -71,6 +71,16 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def check_results_dir(path: str | os.PathLike) -> Path:
+    """``path`` as a results folder to be (``FgslamError`` where it is a file): checked before the work."""
+    from fgslam.errors import FgslamError
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise FgslamError(f"{out}: exists and is not a folder, expected a results folder (--out)")
+    return out
+
+
 @contextlib.contextmanager
 def output_dir(path: str | os.PathLike, dataset_root: str | os.PathLike | None = None) -> Iterator[Path]:
     """The results folder ``path`` for the body's writes, created when missing.
@@ -84,9 +94,7 @@ def output_dir(path: str | os.PathLike, dataset_root: str | os.PathLike | None =
     """
     from fgslam.errors import FgslamError
 
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise FgslamError(f"{out}: exists and is not a folder, expected a results folder")
+    out = check_results_dir(path)
     if dataset_root is not None and out.resolve() in (Path(dataset_root).resolve(),
                                                       (Path(dataset_root) / "groundtruth").resolve()):
         # (a run's speakers.csv and arrivals.csv would replace the dataset's, or its truth)

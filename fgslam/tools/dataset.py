@@ -101,6 +101,16 @@ class OdometryNoise:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def check_finite(samples: np.ndarray, first: int = 0, fs_hz: float | None = None, name: str | None = None) -> None:
+    """``AudioError`` naming the first NaN or inf of ``samples`` (N,): its index ``first + i``, its time where
+    ``fs_hz`` is given, and the file ``name`` where given; nothing when every sample is finite."""
+    bad = ~np.isfinite(samples)
+    if bad.any():
+        i = int(np.argmax(bad))
+        at = f"sample {first + i}" + ("" if fs_hz is None else f" ({(first + i) / fs_hz:.3f} s)")
+        raise AudioError(("" if name is None else f"{name}: ") + f"{at} is {samples[i]}, expected finite audio samples")
+
+
 @dataclass
 class Audio:
     """Lazy access to one channel of the microphone recording.
